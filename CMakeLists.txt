@@ -1,0 +1,42 @@
+cmake_minimum_required(VERSION 3.18)
+project(vecsurf LANGUAGES CXX)
+
+# The plugin is compiled against the installed Mitsuba and Dr.Jit wheels: their
+# headers, their libraries, and the flags their ABI was built with.
+find_package(Python COMPONENTS Interpreter REQUIRED)
+function(python_path out code)
+  execute_process(COMMAND "${Python_EXECUTABLE}" -c "${code}"
+                  OUTPUT_VARIABLE value OUTPUT_STRIP_TRAILING_WHITESPACE
+                  RESULT_VARIABLE rc)
+  if(NOT rc EQUAL 0)
+    message(FATAL_ERROR "vecsurf: could not run '${code}' with ${Python_EXECUTABLE}: "
+                        "install mitsuba==3.9.1, drjit==1.5.0 and nanobind first")
+  endif()
+  set(${out} "${value}" PARENT_SCOPE)
+endfunction()
+python_path(MI_DIR "import mitsuba, os; print(os.path.dirname(mitsuba.__file__))")
+python_path(DR_DIR "import drjit, os; print(os.path.dirname(drjit.__file__))")
+python_path(NB_INC "import nanobind; print(nanobind.include_dir())")
+python_path(NB_DIR "import nanobind, os; print(os.path.dirname(nanobind.__file__))")
+
+add_library(vectorsurface MODULE plugin/vectorsurface.cpp)
+set_target_properties(vectorsurface PROPERTIES
+  PREFIX ""
+  CXX_STANDARD 17
+  CXX_STANDARD_REQUIRED ON
+  CXX_VISIBILITY_PRESET hidden
+  POSITION_INDEPENDENT_CODE ON
+  # vecsurf/plugins/ -> site-packages/{mitsuba,drjit}
+  INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
+  BUILD_RPATH "${MI_DIR};${DR_DIR}")
+target_include_directories(vectorsurface PRIVATE
+  "${MI_DIR}/include" "${DR_DIR}/include" "${NB_INC}"
+  "${NB_DIR}/ext/robin_map/include")
+target_compile_options(vectorsurface PRIVATE -O3 -march=haswell -fno-strict-aliasing -fno-math-errno)
+target_compile_definitions(vectorsurface PRIVATE
+  MI_ENABLE_LLVM=1 MI_ENABLE_CUDA=1 MI_ENABLE_EMBREE=1 MI_ENABLE_AUTODIFF=1
+  LITTLE_ENDIAN NDEBUG)
+target_link_libraries(vectorsurface PRIVATE
+  "${MI_DIR}/libmitsuba.so" "${DR_DIR}/libdrjit-core.so" "${DR_DIR}/libdrjit-extra.so")
+
+install(TARGETS vectorsurface LIBRARY DESTINATION vecsurf/plugins)

@@ -1,0 +1,772 @@
+/*
+    classification_tree.h -- the classification description of a surface
+    (Gusyatin and Semikin, 2008): sampling step, octree of domains, split by
+    extremum count, face-neighbour inclusion.
+
+    The result is kept in flat arrays (nodes, domains, pieces, piece indices)
+    so that another implementation of the per-domain iteration (Dr.Jit, a
+    GPU) can read it as it is.
+
+    Stage 1  sampling_step()           dp from (8), safe for either sign of (6)
+    Stage 2  build_octree()            samples (10) placed with (11), split while
+                                       p_x OR p_y OR p_z (optionally: normals)
+    Stage 3  include_face_neighbours() the majorant approach
+    Seeds    make_pieces()             what the per-domain iteration starts from
+*/
+
+#pragma once
+
+#include "surface.h"
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cstring>
+#include <functional>
+#include <numeric>
+#include <sstream>
+#include <thread>
+
+namespace vecsurf {
+
+struct Box {
+    Vec3 lo, hi;
+    Vec3 center() const { return (lo + hi) * 0.5; }
+    Vec3 extent() const { return hi - lo; }
+    Box expanded(double m) const { return { lo - Vec3(m, m, m), hi + Vec3(m, m, m) }; }
+    bool contains(const Vec3 &p) const {
+        return p.x >= lo.x && p.x <= hi.x && p.y >= lo.y && p.y <= hi.y &&
+               p.z >= lo.z && p.z <= hi.z;
+    }
+    bool overlaps(const Box &b) const {
+        return lo.x < b.hi.x && b.lo.x < hi.x && lo.y < b.hi.y && b.lo.y < hi.y &&
+               lo.z < b.hi.z && b.lo.z < hi.z;
+    }
+};
+
+/// When a domain is split into its 8 children.
+enum class SplitCriterion : uint8_t {
+    Extrema,        ///< the paper: p_x OR p_y OR p_z
+    ExtremaNormals  ///< the paper's, OR the normals spread wider than a cone
+};
+
+struct TreeParameters {
+    double gamma = std::ldexp(1.0, -10);  ///< angular error of the system (rad)
+    double min_distance = 0;              ///< L_min, world units (> 0)
+    int max_depth = 10;
+    bool neighbors = true;
+    SplitCriterion split = SplitCriterion::ExtremaNormals;
+    double max_normal_angle = 0.25;       ///< cone half-angle (rad) for ExtremaNormals
+    uint64_t max_samples = 1ull << 24;
+    int threads = 0;                      ///< 0: all hardware threads
+};
+
+/// A node of the octree: a domain D_i (1), its children L_ch by index.
+struct Node {
+    Box box;
+    int32_t first_child = -1;  ///< 8 consecutive children, or -1 for a leaf
+    int32_t domain = -1;       ///< index into Tree::domains for leaves holding the surface
+    int32_t depth = 0;
+};
+
+/// One connected piece of the surface inside a leaf: a parameter rectangle
+/// (unwrapped, so it may cross a seam), its linearization at the centre,
+/// and conservative bounds used to reject rays before iterating.
+struct Piece {
+    double u0, u1, v0, v1;      ///< parameter rectangle of the piece
+    double cu, cv;              ///< its centre, the first seed
+    Vec3 pc;                    ///< F(cu, cv)
+    double pinv[2][3];          ///< least-squares inverse of [F_u F_v] at the centre
+    Vec3 n0;                    ///< mean unit normal (zero if undefined)
+    double h0, h1;              ///< n0 . F over the piece, padded
+    Box aabb;                   ///< bounds of the piece, padded
+};
+
+enum DomainFlags : uint8_t {
+    HoldsSamples = 1,   ///< samples of (10) fell into it
+    AddedByNeighbor = 2, ///< holds the surface through face-neighbour inclusion
+    AtMaxDepth = 4       ///< wanted to split, stopped by max_depth
+};
+
+/// A leaf domain whose L_surf is not empty: one Embree primitive.
+struct Domain {
+    Box box;
+    uint32_t node;
+    uint32_t piece_begin, piece_count;  ///< range of Tree::piece_index
+    uint8_t flags;
+};
+
+struct TreeStats {
+    uint64_t samples = 0, samples_u = 0, samples_v = 0;
+    double dp = 0, du = 0, dv = 0, denominator = 0;
+    int depth = 0;
+    uint64_t nodes = 0, leaves = 0, surface_leaves = 0, neighbor_leaves = 0,
+             max_depth_leaves = 0, pieces = 0;
+    double build_seconds = 0;
+    /// step, sampling, extrema, octree, pieces, neighbours
+    double stage_seconds[6] = { 0, 0, 0, 0, 0, 0 };
+    uint64_t memory_bytes = 0;
+};
+
+struct Tree {
+    std::vector<Node> nodes;          ///< nodes[0] is the root
+    std::vector<Domain> domains;      ///< surface leaves, the Embree primitives
+    std::vector<Piece> pieces;
+    std::vector<uint32_t> piece_index;
+    double margin = 0;                ///< L_min * gamma: bound on the gap between samples
+    double scale = 1;                 ///< size of the root domain
+    TreeStats stats;
+
+    uint64_t memory_bytes() const {
+        return nodes.size() * sizeof(Node) + domains.size() * sizeof(Domain) +
+               pieces.size() * sizeof(Piece) + piece_index.size() * sizeof(uint32_t);
+    }
+};
+
+struct TreeError : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
+
+// -----------------------------------------------------------------------
+//  The builder
+// -----------------------------------------------------------------------
+
+class TreeBuilder {
+public:
+    TreeBuilder(const Surface &surface, const TreeParameters &params)
+        : m_s(surface), m_p(params) { }
+
+    Tree build() {
+        auto t0 = std::chrono::steady_clock::now();
+        m_tree = Tree();
+        auto lap = [&, t = t0](int stage) mutable {
+            auto now = std::chrono::steady_clock::now();
+            m_tree.stats.stage_seconds[stage] = std::chrono::duration<double>(now - t).count();
+            t = now;
+        };
+        sampling_step();            lap(0);
+        evaluate_samples();         lap(1);
+        count_extrema();            lap(2);
+        build_octree();             lap(3);
+        make_pieces();              lap(4);
+        if (m_p.neighbors)
+            include_face_neighbours();
+        release_samples();          lap(5);
+        auto &st = m_tree.stats;
+        st.nodes = m_tree.nodes.size();
+        st.pieces = m_tree.pieces.size();
+        st.build_seconds =
+            std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+        st.memory_bytes = m_tree.memory_bytes();
+        return std::move(m_tree);
+    }
+
+    /// Check whether the ends of a parameter range map to the same points.
+    static void detect_wrap(Surface &s) {
+        const int n = 33;
+        double diag = 0, gap_u = 0, gap_v = 0;
+        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+        for (int i = 0; i < n; ++i) {
+            double t = (double) i / (n - 1);
+            double u = s.u_min + t * (s.u_max - s.u_min), v = s.v_min + t * (s.v_max - s.v_min);
+            Vec3 a = s.eval(s.u_min, v).p, b = s.eval(s.u_max, v).p;
+            Vec3 c = s.eval(u, s.v_min).p, d = s.eval(u, s.v_max).p;
+            gap_u = std::max(gap_u, norm(a - b));
+            gap_v = std::max(gap_v, norm(c - d));
+            for (const Vec3 &p : { a, b, c, d })
+                for (int k = 0; k < 3; ++k) {
+                    lo[k] = std::min(lo[k], p[k]);
+                    hi[k] = std::max(hi[k], p[k]);
+                }
+        }
+        diag = norm(hi - lo);
+        s.wrap_u = gap_u <= 1e-9 * diag;
+        s.wrap_v = gap_v <= 1e-9 * diag;
+    }
+
+private:
+    // ---------------------------------------------------------------
+    //  Stage 1: the sampling step (8)
+    // ---------------------------------------------------------------
+
+    /* dF = F_u du + F_v dv is a sum, so |dF| <= dp (|F_u| + |F_v|) whatever
+       the angle between F_u and F_v: this bound is safe for either sign in
+       (6)-(7). Its maximum over the parameter ranges is estimated on a dense
+       grid and enlarged by 10%. */
+    void sampling_step() {
+        const int G = 257;
+        double dmax = 0;
+        for (int i = 0; i < G; ++i)
+            for (int j = 0; j < G; ++j) {
+                double u = m_s.u_min + (m_s.u_max - m_s.u_min) * i / (G - 1),
+                       v = m_s.v_min + (m_s.v_max - m_s.v_min) * j / (G - 1);
+                SurfacePoint sp = m_s.eval(u, v);
+                double d = norm(sp.fu) + norm(sp.fv);
+                if (!std::isfinite(d) || !std::isfinite(sp.p.x) || !std::isfinite(sp.p.y) ||
+                    !std::isfinite(sp.p.z))
+                    throw TreeError(not_finite_message(u, v));
+                dmax = std::max(dmax, d);
+            }
+        if (!(dmax > 0))
+            throw TreeError("the surface does not depend on u or v (F_u = F_v = 0 "
+                            "everywhere): it is a single point, check x, y and z");
+        dmax *= 1.1;
+
+        double dp = m_p.min_distance * m_p.gamma / dmax;
+        double nu = std::ceil((m_s.u_max - m_s.u_min) / dp),
+               nv = std::ceil((m_s.v_max - m_s.v_min) / dp);
+        if (!m_s.wrap_u) nu += 1;
+        if (!m_s.wrap_v) nv += 1;
+        nu = std::max(nu, 3.0);
+        nv = std::max(nv, 3.0);
+        double count = nu * nv;
+        if (count > (double) m_p.max_samples) {
+            std::ostringstream oss;
+            oss << "the sampling step dp = " << dp << " from (8) needs "
+                << (uint64_t) nu << " x " << (uint64_t) nv << " = " << (uint64_t) count
+                << " samples, more than max_samples = " << m_p.max_samples
+                << ". Increase 'gamma' (now " << m_p.gamma << " rad) or 'min_distance' (now "
+                << m_p.min_distance << "), or raise 'max_samples'";
+            throw TreeError(oss.str());
+        }
+        m_nu = (uint32_t) nu;
+        m_nv = (uint32_t) nv;
+        m_du = (m_s.u_max - m_s.u_min) / (m_s.wrap_u ? m_nu : m_nu - 1);
+        m_dv = (m_s.v_max - m_s.v_min) / (m_s.wrap_v ? m_nv : m_nv - 1);
+
+        auto &st = m_tree.stats;
+        st.dp = dp;
+        st.du = m_du;
+        st.dv = m_dv;
+        st.denominator = dmax;
+        st.samples_u = m_nu;
+        st.samples_v = m_nv;
+        st.samples = (uint64_t) m_nu * m_nv;
+        m_tree.margin = m_p.min_distance * m_p.gamma;
+    }
+
+    std::string not_finite_message(double u, double v) const {
+        std::ostringstream oss;
+        oss << "the surface is not finite at u = " << u << ", v = " << v
+            << ": an expression is undefined there (sqrt or log of a negative value, "
+               "division by zero, ...). Restrict u_min/u_max/v_min/v_max to where x, y "
+               "and z are defined";
+        return oss.str();
+    }
+
+    // ---------------------------------------------------------------
+    //  Stage 2, task 1: the samples (9)-(10)
+    // ---------------------------------------------------------------
+
+    double u_of(uint32_t k) const { return m_s.u_min + m_du * k; }
+    double v_of(uint32_t l) const { return m_s.v_min + m_dv * l; }
+
+    int thread_count() const {
+        int n = m_p.threads > 0 ? m_p.threads : (int) std::thread::hardware_concurrency();
+        return std::max(1, n);
+    }
+
+    void parallel_for(uint32_t count, const std::function<void(uint32_t, uint32_t)> &body) const {
+        int n = std::min<int>(thread_count(), (int) std::max<uint32_t>(1, count / 16));
+        if (n <= 1) {
+            body(0, count);
+            return;
+        }
+        std::vector<std::thread> workers;
+        for (int i = 0; i < n; ++i) {
+            uint32_t b = (uint32_t) ((uint64_t) count * i / n),
+                     e = (uint32_t) ((uint64_t) count * (i + 1) / n);
+            workers.emplace_back(body, b, e);
+        }
+        for (auto &w : workers) w.join();
+    }
+
+    void evaluate_samples() {
+        size_t n = (size_t) m_nu * m_nv;
+        m_pos.resize(3 * n);
+        m_nrm.resize(3 * n);
+        // Positions relative to a centre, in float: keeps precision far from the origin
+        SurfacePoint c = m_s.eval(0.5 * (m_s.u_min + m_s.u_max), 0.5 * (m_s.v_min + m_s.v_max));
+        m_origin = c.p;
+        std::atomic<bool> bad{ false };
+        std::atomic<uint64_t> bad_at{ 0 };
+        parallel_for(m_nu, [&](uint32_t kb, uint32_t ke) {
+            std::vector<Surface::ScalarJet> regs(m_s.program.size());
+            for (uint32_t k = kb; k < ke; ++k)
+                for (uint32_t l = 0; l < m_nv; ++l) {
+                    SurfacePoint sp = m_s.eval(u_of(k), v_of(l), regs.data());
+                    size_t i = (size_t) k * m_nv + l;
+                    Vec3 q = sp.p - m_origin;
+                    Vec3 nn = cross(sp.fu, sp.fv);
+                    double len = norm(nn);
+                    if (!std::isfinite(q.x + q.y + q.z) || !std::isfinite(len)) {
+                        bad = true;
+                        bad_at = i;
+                    }
+                    double s = (len > 1e-300 && std::isfinite(len)) ? 1.0 / len : 0.0;
+                    for (int a = 0; a < 3; ++a) {
+                        m_pos[3 * i + a] = (float) q[a];
+                        m_nrm[3 * i + a] = (float) (nn[a] * s);
+                    }
+                }
+        });
+        if (bad) {
+            uint64_t i = bad_at;
+            throw TreeError(not_finite_message(u_of((uint32_t) (i / m_nv)),
+                                               v_of((uint32_t) (i % m_nv))));
+        }
+    }
+
+    // Neighbour (k + dk, l + dl) of a sample, with wrap-around; false if none.
+    bool neighbour(uint32_t k, uint32_t l, int dk, int dl, uint32_t &out) const {
+        int64_t kk = (int64_t) k + dk, ll = (int64_t) l + dl;
+        if (kk >= 0 && kk < m_nu && ll >= 0 && ll < m_nv) {  // the common case
+            out = (uint32_t) (kk * m_nv + ll);
+            return true;
+        }
+        if (kk < 0 || kk >= m_nu) {
+            if (!m_s.wrap_u) return false;
+            kk = (kk + m_nu) % m_nu;
+        }
+        if (ll < 0 || ll >= m_nv) {
+            if (!m_s.wrap_v) return false;
+            ll = (ll + m_nv) % m_nv;
+        }
+        out = (uint32_t) (kk * m_nv + ll);
+        return true;
+    }
+
+    // ---------------------------------------------------------------
+    //  Stage 2, task 2: extrema of x, y, z on the sample grid
+    // ---------------------------------------------------------------
+
+    /* A sample is an extremum of coordinate a when it is >= (<=) its four
+       grid neighbours and differs from at least one: a non-strict local
+       extremum, so that a ridge of equal maxima (the top circle of a torus)
+       counts, as one extremum. Extremum samples connected on the grid form
+       one extremum; N_a is the number of distinct ones in a domain. */
+    void count_extrema() {
+        size_t n = (size_t) m_nu * m_nv;
+        m_flags.assign(n, 0);
+        parallel_for(m_nu, [&](uint32_t kb, uint32_t ke) {
+            const int dk[4] = { 1, -1, 0, 0 }, dl[4] = { 0, 0, 1, -1 };
+            for (uint32_t k = kb; k < ke; ++k)
+                for (uint32_t l = 0; l < m_nv; ++l) {
+                    size_t i = (size_t) k * m_nv + l;
+                    uint8_t f = 0;
+                    for (int a = 0; a < 3; ++a) {
+                        float x = m_pos[3 * i + a];
+                        bool ge = true, le = true, differs = false;
+                        for (int q = 0; q < 4; ++q) {
+                            uint32_t j;
+                            if (!neighbour(k, l, dk[q], dl[q], j)) continue;
+                            float y = m_pos[3 * (size_t) j + a];
+                            ge &= x >= y;
+                            le &= x <= y;
+                            differs |= x != y;
+                        }
+                        if (differs && ge) f |= (uint8_t) (1u << (2 * a));
+                        if (differs && le) f |= (uint8_t) (1u << (2 * a + 1));
+                    }
+                    m_flags[i] = f;
+                }
+        });
+
+        // Connected components of extremum samples, per flag bit
+        for (int bit = 0; bit < 6; ++bit) {
+            std::vector<uint32_t> &list = m_extremum_samples[bit];
+            list.clear();
+            for (size_t i = 0; i < n; ++i)
+                if (m_flags[i] & (1u << bit)) list.push_back((uint32_t) i);
+            std::vector<uint32_t> parent(list.size());
+            std::iota(parent.begin(), parent.end(), 0u);
+            auto find = [&](uint32_t x) {
+                while (parent[x] != x) x = parent[x] = parent[parent[x]];
+                return x;
+            };
+            for (uint32_t a = 0; a < list.size(); ++a) {
+                uint32_t k = list[a] / m_nv, l = list[a] % m_nv;
+                for (int dk = -1; dk <= 1; ++dk)
+                    for (int dl = -1; dl <= 1; ++dl) {
+                        uint32_t j;
+                        if ((dk == 0 && dl == 0) || !neighbour(k, l, dk, dl, j)) continue;
+                        if (!(m_flags[j] & (1u << bit))) continue;
+                        uint32_t b = (uint32_t) (std::lower_bound(list.begin(), list.end(), j) -
+                                                 list.begin());
+                        parent[find(a)] = find(b);
+                    }
+            }
+            std::vector<uint32_t> &label = m_extremum_label[bit];
+            label.resize(list.size());
+            for (uint32_t a = 0; a < list.size(); ++a) label[a] = find(a);
+        }
+    }
+
+    uint32_t extremum_label(int bit, uint32_t sample) const {
+        const auto &list = m_extremum_samples[bit];
+        size_t a = (size_t) (std::lower_bound(list.begin(), list.end(), sample) - list.begin());
+        // Labels of maxima and minima of one axis must differ: tag with the bit
+        return m_extremum_label[bit][a] * 2u + (uint32_t) (bit & 1);
+    }
+
+    Vec3 sample_pos(uint32_t i) const {
+        return { m_pos[3 * (size_t) i], m_pos[3 * (size_t) i + 1], m_pos[3 * (size_t) i + 2] };
+    }
+
+    /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test).
+    bool wants_split(const uint32_t *idx, size_t count) const {
+        for (int a = 0; a < 3; ++a) {
+            bool seen = false;
+            uint32_t first = 0;
+            for (size_t s = 0; s < count; ++s) {
+                uint8_t f = (uint8_t) ((m_flags[idx[s]] >> (2 * a)) & 3u);
+                if (!f) continue;
+                for (int t = 0; t < 2; ++t) {
+                    if (!(f & (1u << t))) continue;
+                    uint32_t lab = extremum_label(2 * a + t, idx[s]);
+                    if (!seen) { seen = true; first = lab; }
+                    else if (lab != first) return true;  // N_a > 1, so p_a = 1
+                }
+            }
+        }
+        if (m_p.split == SplitCriterion::ExtremaNormals) {
+            double m[3] = { 0, 0, 0 };
+            for (size_t s = 0; s < count; ++s)
+                for (int a = 0; a < 3; ++a) m[a] += m_nrm[3 * (size_t) idx[s] + a];
+            double len = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+            if (!(len > 0)) return false;  // only singular samples: no normal to judge
+            double cos_max = std::cos(m_p.max_normal_angle);
+            for (size_t s = 0; s < count; ++s) {
+                const float *nn = &m_nrm[3 * (size_t) idx[s]];
+                if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) continue;  // singular point
+                double c = (nn[0] * m[0] + nn[1] * m[1] + nn[2] * m[2]) / len;
+                if (c < cos_max) return true;
+            }
+        }
+        return false;
+    }
+
+    // ---------------------------------------------------------------
+    //  Stage 2: the octree of domains (1), samples placed with (11)
+    // ---------------------------------------------------------------
+
+    void build_octree() {
+        size_t n = (size_t) m_nu * m_nv;
+        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+        for (size_t i = 0; i < n; ++i)
+            for (int a = 0; a < 3; ++a) {
+                lo[a] = std::min(lo[a], (double) m_pos[3 * i + a]);
+                hi[a] = std::max(hi[a], (double) m_pos[3 * i + a]);
+            }
+        double size = std::max({ hi.x - lo.x, hi.y - lo.y, hi.z - lo.z });
+        if (!(size > 0) || !std::isfinite(size))
+            throw TreeError("the bounding box of the surface is degenerate or infinite");
+        // The root is the bounding box, padded by the sampling margin and a little
+        // more so that flat surfaces (a plane) still get a box with volume.
+        double pad = m_tree.margin + 1e-6 * size;
+        Box root{ lo - Vec3(pad, pad, pad), hi + Vec3(pad, pad, pad) };
+        m_tree.scale = norm(root.extent());
+
+        m_idx.resize(n);
+        std::iota(m_idx.begin(), m_idx.end(), 0u);
+        m_tmp.resize(n);
+        m_sample_begin.clear();
+
+        m_tree.nodes.push_back(Node{ root, -1, -1, 0 });
+        struct Task { uint32_t node; size_t begin, end; };
+        std::vector<Task> stack{ { 0, 0, n } };
+        auto &st = m_tree.stats;
+        while (!stack.empty()) {
+            Task task = stack.back();
+            stack.pop_back();
+            Node node = m_tree.nodes[task.node];
+            size_t count = task.end - task.begin;
+            st.depth = std::max(st.depth, node.depth);
+            if (count == 0) {
+                ++st.leaves;
+                continue;
+            }
+            bool split = wants_split(m_idx.data() + task.begin, count);
+            if (!split || node.depth >= m_p.max_depth) {
+                ++st.leaves;
+                ++st.surface_leaves;
+                Domain d;
+                d.box = node.box;
+                d.node = task.node;
+                d.piece_begin = d.piece_count = 0;
+                d.flags = HoldsSamples | (split ? AtMaxDepth : 0);
+                if (split) ++st.max_depth_leaves;
+                m_tree.nodes[task.node].domain = (int32_t) m_tree.domains.size();
+                m_tree.domains.push_back(d);
+                m_sample_begin.push_back({ task.begin, task.end });
+                continue;
+            }
+            // Split into 8 equal children through the centre, stable in sample order
+            Vec3 c = node.box.center();
+            size_t bucket[9] = { 0 };
+            auto child_of = [&](uint32_t i) {
+                const float *p = &m_pos[3 * (size_t) i];
+                return (p[0] > c.x ? 1 : 0) | (p[1] > c.y ? 2 : 0) | (p[2] > c.z ? 4 : 0);
+            };
+            for (size_t s = task.begin; s < task.end; ++s) ++bucket[child_of(m_idx[s]) + 1];
+            for (int b = 0; b < 8; ++b) bucket[b + 1] += bucket[b];
+            size_t fill[8];
+            for (int b = 0; b < 8; ++b) fill[b] = task.begin + bucket[b];
+            for (size_t s = task.begin; s < task.end; ++s)
+                m_tmp[fill[child_of(m_idx[s])]++] = m_idx[s];
+            std::copy(m_tmp.begin() + task.begin, m_tmp.begin() + task.end,
+                      m_idx.begin() + task.begin);
+
+            int32_t first = (int32_t) m_tree.nodes.size();
+            m_tree.nodes[task.node].first_child = first;
+            for (int b = 0; b < 8; ++b) {
+                Box cb;
+                for (int a = 0; a < 3; ++a) {
+                    bool upper = (b >> a) & 1;
+                    cb.lo[a] = upper ? c[a] : node.box.lo[a];
+                    cb.hi[a] = upper ? node.box.hi[a] : c[a];
+                }
+                m_tree.nodes.push_back(Node{ cb, -1, -1, node.depth + 1 });
+                stack.push_back({ (uint32_t) (first + b), task.begin + bucket[b],
+                                  task.begin + bucket[b + 1] });
+            }
+        }
+    }
+
+    // ---------------------------------------------------------------
+    //  Seeds: connected pieces of the surface in each leaf
+    // ---------------------------------------------------------------
+
+    void make_pieces() {
+        auto &D = m_tree.domains;
+        // For every sample: its domain and its position in that domain's list
+        // (m_tmp is free after the octree: reuse it)
+        std::vector<uint32_t> &local = m_tmp;
+        std::vector<uint32_t> leaf_of((size_t) m_nu * m_nv);
+        for (uint32_t d = 0; d < D.size(); ++d)
+            for (size_t s = m_sample_begin[d].first; s < m_sample_begin[d].second; ++s) {
+                leaf_of[m_idx[s]] = d;
+                local[m_idx[s]] = (uint32_t) (s - m_sample_begin[d].first);
+            }
+        std::vector<std::vector<Piece>> per_domain(D.size());
+        parallel_for((uint32_t) D.size(), [&](uint32_t db, uint32_t de) {
+            std::vector<uint32_t> parent;
+            for (uint32_t d = db; d < de; ++d) {
+                auto [b, e] = m_sample_begin[d];
+                const uint32_t *idx = m_idx.data() + b;
+                size_t n = e - b;
+                parent.resize(n);
+                std::iota(parent.begin(), parent.end(), 0u);
+                auto find = [&](uint32_t x) {
+                    while (parent[x] != x) x = parent[x] = parent[parent[x]];
+                    return x;
+                };
+                const int dk[4] = { 1, 0, 1, 1 }, dl[4] = { 0, 1, 1, -1 };
+                for (uint32_t s = 0; s < n; ++s) {
+                    uint32_t k = idx[s] / m_nv, l = idx[s] % m_nv;
+                    for (int q = 0; q < 4; ++q) {
+                        uint32_t j;
+                        if (!neighbour(k, l, dk[q], dl[q], j) || leaf_of[j] != d) continue;
+                        parent[find(s)] = find(local[j]);
+                    }
+                }
+                std::vector<std::vector<uint32_t>> comps;
+                std::vector<int32_t> comp_of(n, -1);
+                for (uint32_t s = 0; s < n; ++s) {
+                    uint32_t r = find(s);
+                    if (comp_of[r] < 0) {
+                        comp_of[r] = (int32_t) comps.size();
+                        comps.emplace_back();
+                    }
+                    comps[comp_of[r]].push_back(idx[s]);
+                }
+                for (auto &comp : comps)
+                    per_domain[d].push_back(make_piece(comp));
+            }
+        });
+        for (size_t d = 0; d < D.size(); ++d) {
+            D[d].piece_begin = (uint32_t) m_tree.piece_index.size();
+            D[d].piece_count = (uint32_t) per_domain[d].size();
+            for (auto &p : per_domain[d]) {
+                m_tree.piece_index.push_back((uint32_t) m_tree.pieces.size());
+                m_tree.pieces.push_back(p);
+            }
+        }
+    }
+
+    /// Smallest interval (in grid steps) covering indices on a ring of size n.
+    static void ring_extent(std::vector<uint32_t> &vals, uint32_t n, bool wraps,
+                            int64_t &lo, int64_t &hi) {
+        std::sort(vals.begin(), vals.end());
+        vals.erase(std::unique(vals.begin(), vals.end()), vals.end());
+        lo = vals.front();
+        hi = vals.back();
+        if (!wraps || vals.size() < 2) return;
+        // The largest gap between consecutive values is left out of the interval
+        int64_t best_gap = (int64_t) vals.front() + n - vals.back();
+        size_t best = vals.size() - 1;
+        for (size_t i = 0; i + 1 < vals.size(); ++i) {
+            int64_t gap = (int64_t) vals[i + 1] - vals[i];
+            if (gap > best_gap) { best_gap = gap; best = i; }
+        }
+        if (best != vals.size() - 1) {
+            lo = vals[best + 1];
+            hi = (int64_t) vals[best] + n;
+        }
+    }
+
+    Piece make_piece(const std::vector<uint32_t> &samples) const {
+        std::vector<uint32_t> ks, ls;
+        ks.reserve(samples.size());
+        ls.reserve(samples.size());
+        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300), nsum;
+        for (uint32_t i : samples) {
+            ks.push_back(i / m_nv);
+            ls.push_back(i % m_nv);
+            Vec3 p = sample_pos(i);
+            for (int a = 0; a < 3; ++a) {
+                lo[a] = std::min(lo[a], p[a]);
+                hi[a] = std::max(hi[a], p[a]);
+                nsum[a] += m_nrm[3 * (size_t) i + a];
+            }
+        }
+        int64_t k0, k1, l0, l1;
+        ring_extent(ks, m_nu, m_s.wrap_u, k0, k1);
+        ring_extent(ls, m_nv, m_s.wrap_v, l0, l1);
+
+        Piece pc;
+        // One grid step around the samples: the surface between them and the next
+        pc.u0 = m_s.u_min + m_du * (k0 - 1);
+        pc.u1 = m_s.u_min + m_du * (k1 + 1);
+        pc.v0 = m_s.v_min + m_dv * (l0 - 1);
+        pc.v1 = m_s.v_min + m_dv * (l1 + 1);
+        if (!m_s.wrap_u) { pc.u0 = std::max(pc.u0, m_s.u_min); pc.u1 = std::min(pc.u1, m_s.u_max); }
+        if (!m_s.wrap_v) { pc.v0 = std::max(pc.v0, m_s.v_min); pc.v1 = std::min(pc.v1, m_s.v_max); }
+        pc.cu = 0.5 * (pc.u0 + pc.u1);
+        pc.cv = 0.5 * (pc.v0 + pc.v1);
+
+        SurfacePoint c = m_s.eval(pc.cu, pc.cv);
+        pc.pc = c.p;
+        linearization_inverse(c.fu, c.fv, pc.pinv);
+
+        double m = m_tree.margin;
+        pc.aabb = Box{ lo + m_origin, hi + m_origin }.expanded(m);
+        double len = norm(nsum);
+        pc.n0 = len > 0 ? nsum * (1.0 / len) : Vec3();
+        pc.h0 = 1e300;
+        pc.h1 = -1e300;
+        for (uint32_t i : samples) {
+            double h = dot(pc.n0, sample_pos(i) + m_origin);
+            pc.h0 = std::min(pc.h0, h);
+            pc.h1 = std::max(pc.h1, h);
+        }
+        pc.h0 -= m;
+        pc.h1 += m;
+        return pc;
+    }
+
+    static void linearization_inverse(const Vec3 &fu, const Vec3 &fv, double out[2][3]) {
+        double a = dot(fu, fu), b = dot(fu, fv), d = dot(fv, fv);
+        double det = a * d - b * b;
+        if (!(std::abs(det) > 1e-300)) {
+            std::memset(out, 0, sizeof(double) * 6);
+            return;
+        }
+        double ia = d / det, ib = -b / det, id = a / det;
+        for (int k = 0; k < 3; ++k) {
+            out[0][k] = ia * fu[k] + ib * fv[k];
+            out[1][k] = ib * fu[k] + id * fv[k];
+        }
+    }
+
+    // ---------------------------------------------------------------
+    //  Stage 3: face-neighbour inclusion (the majorant approach)
+    // ---------------------------------------------------------------
+
+    void include_face_neighbours() {
+        auto &T = m_tree;
+        size_t original = T.domains.size();
+        std::vector<std::vector<uint32_t>> added;  // pieces for new domains
+        std::vector<uint32_t> hits;
+        double eps = 1e-9 * T.scale;
+        for (size_t d = 0; d < original; ++d) {
+            const Box b = T.domains[d].box;  // copy: domains grows below
+            for (int axis = 0; axis < 3; ++axis)
+                for (int side = 0; side < 2; ++side) {
+                    // A thin slab just outside the face, shrunk so that only
+                    // leaves sharing part of the face's area are found
+                    Box face = b;
+                    for (int a = 0; a < 3; ++a)
+                        if (a != axis) { face.lo[a] += eps; face.hi[a] -= eps; }
+                    if (side == 0) { face.hi[axis] = b.lo[axis]; face.lo[axis] = b.lo[axis] - eps; }
+                    else { face.lo[axis] = b.hi[axis]; face.hi[axis] = b.hi[axis] + eps; }
+                    hits.clear();
+                    leaves_overlapping(face, 0, hits);
+                    for (uint32_t node : hits) {
+                        Node &nd = T.nodes[node];
+                        if (nd.domain >= 0 && (T.domains[nd.domain].flags & HoldsSamples))
+                            continue;  // already holds the surface
+                        if (nd.domain < 0) {
+                            nd.domain = (int32_t) T.domains.size();
+                            Domain nd_dom;
+                            nd_dom.box = nd.box;
+                            nd_dom.node = node;
+                            nd_dom.piece_begin = nd_dom.piece_count = 0;
+                            nd_dom.flags = AddedByNeighbor;
+                            T.domains.push_back(nd_dom);
+                            added.emplace_back();
+                        }
+                        auto &list = added[nd.domain - original];
+                        const Domain &src = T.domains[d];
+                        for (uint32_t q = 0; q < src.piece_count; ++q)
+                            list.push_back(T.piece_index[src.piece_begin + q]);
+                    }
+                }
+        }
+        for (size_t i = 0; i < added.size(); ++i) {
+            auto &list = added[i];
+            std::sort(list.begin(), list.end());
+            list.erase(std::unique(list.begin(), list.end()), list.end());
+            Domain &dom = T.domains[original + i];
+            dom.piece_begin = (uint32_t) T.piece_index.size();
+            dom.piece_count = (uint32_t) list.size();
+            T.piece_index.insert(T.piece_index.end(), list.begin(), list.end());
+        }
+        T.stats.neighbor_leaves = added.size();
+    }
+
+    void leaves_overlapping(const Box &q, uint32_t node, std::vector<uint32_t> &out) const {
+        const Node &nd = m_tree.nodes[node];
+        if (!nd.box.overlaps(q)) return;
+        if (nd.first_child < 0) {
+            out.push_back(node);
+            return;
+        }
+        for (int c = 0; c < 8; ++c) leaves_overlapping(q, (uint32_t) nd.first_child + c, out);
+    }
+
+    void release_samples() {
+        std::vector<float>().swap(m_pos);
+        std::vector<float>().swap(m_nrm);
+        std::vector<uint8_t>().swap(m_flags);
+        std::vector<uint32_t>().swap(m_idx);
+        std::vector<uint32_t>().swap(m_tmp);
+        // Domain boxes and node boxes were built relative to the centre
+        for (auto &n : m_tree.nodes) { n.box.lo = n.box.lo + m_origin; n.box.hi = n.box.hi + m_origin; }
+        for (auto &d : m_tree.domains) { d.box.lo = d.box.lo + m_origin; d.box.hi = d.box.hi + m_origin; }
+    }
+
+    const Surface &m_s;
+    TreeParameters m_p;
+    Tree m_tree;
+    uint32_t m_nu = 0, m_nv = 0;
+    double m_du = 0, m_dv = 0;
+    Vec3 m_origin;
+    std::vector<float> m_pos, m_nrm;  // per sample, relative to m_origin
+    std::vector<uint8_t> m_flags;     // extremum bits: (max x, min x, max y, ...)
+    std::vector<uint32_t> m_extremum_samples[6], m_extremum_label[6];
+    std::vector<uint32_t> m_idx, m_tmp;
+    std::vector<std::pair<size_t, size_t>> m_sample_begin;  // per original domain
+};
+
+} // namespace vecsurf

@@ -1,0 +1,599 @@
+/*
+    expression.h -- the surface language of vecsurf.
+
+    A surface F(u, v) = (x, y, z) is written as three expressions. They are
+    parsed once, at load time, into one straight-line program (a DAG in
+    topological order, common subexpressions shared, constants folded). The
+    program is then evaluated over a Jet: the value and its exact partial
+    derivatives by forward-mode differentiation, to first or second order.
+
+    The same evaluator runs on double (sampling, per-domain iteration) and on
+    Dr.Jit's JIT types (compute_surface_interaction), where each instruction
+    traces to a few arithmetic operations and nothing else.
+*/
+
+#pragma once
+
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <map>
+#include <stdexcept>
+#include <string>
+#include <tuple>
+#include <type_traits>
+#include <vector>
+
+namespace vecsurf {
+
+/// Raised for any error in an expression; the message names the position.
+struct ExpressionError : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
+
+enum class Op : uint8_t {
+    Const, U, V,
+    Add, Sub, Mul, Div, Neg, PowInt, Pow,
+    Sin, Cos, Tan, Asin, Acos, Atan, Atan2,
+    Sinh, Cosh, Tanh, Exp, Log, Sqrt, Abs, Min, Max
+};
+
+struct Instr {
+    Op op;
+    uint32_t a = 0, b = 0;  ///< operand registers (instructions before this one)
+    int32_t k = 0;          ///< exponent of PowInt
+    double c = 0.0;         ///< value of Const
+};
+
+/// The maximum number of distinct nodes a surface may have (keeps the
+/// evaluator's registers on the stack: no allocation in the inner loop).
+constexpr size_t MaxInstructions = 1024;
+
+/// Three outputs of one shared program.
+struct Program {
+    std::vector<Instr> code;
+    std::array<uint32_t, 3> out{ { 0, 0, 0 } };
+    size_t size() const { return code.size(); }
+};
+
+// -----------------------------------------------------------------------
+//  Parser: recursive descent, building hash-consed, constant-folded nodes
+// -----------------------------------------------------------------------
+
+class Parser {
+public:
+    /// `constants` are the named values (pi, e and the shape's float properties)
+    explicit Parser(const std::map<std::string, double> &constants)
+        : m_constants(constants) { }
+
+    /// Parse one expression into the shared program; returns its register.
+    /// With `allow_uv == false` the expression must be constant.
+    uint32_t parse(const std::string &text, bool allow_uv = true) {
+        m_text = text;
+        m_pos = 0;
+        m_allow_uv = allow_uv;
+        skip_ws();
+        if (m_pos == m_text.size())
+            fail("the expression is empty");
+        uint32_t r = expr();
+        skip_ws();
+        if (m_pos != m_text.size())
+            fail(std::string("unexpected '") + m_text[m_pos] + "'");
+        return r;
+    }
+
+    /// Evaluate a constant expression (range bounds such as "2*pi").
+    double parse_constant(const std::string &text) {
+        uint32_t r = parse(text, false);
+        return m_program.code[r].c;
+    }
+
+    Program &program() { return m_program; }
+
+private:
+    [[noreturn]] void fail(const std::string &what) const {
+        throw ExpressionError(what + " at position " + std::to_string(m_pos + 1) +
+                              " in \"" + m_text + "\"\n    " +
+                              std::string(m_pos + 1, ' ') + "^");
+    }
+
+    void skip_ws() {
+        while (m_pos < m_text.size() && std::isspace((unsigned char) m_text[m_pos]))
+            ++m_pos;
+    }
+
+    bool accept(char c) {
+        skip_ws();
+        if (m_pos < m_text.size() && m_text[m_pos] == c) {
+            ++m_pos;
+            return true;
+        }
+        return false;
+    }
+
+    void expect(char c, const char *context) {
+        if (!accept(c))
+            fail(std::string("expected '") + c + "' " + context);
+    }
+
+    uint32_t expr() {
+        uint32_t r = term();
+        while (true) {
+            if (accept('+')) r = node(Op::Add, r, term());
+            else if (accept('-')) r = node(Op::Sub, r, term());
+            else return r;
+        }
+    }
+
+    uint32_t term() {
+        uint32_t r = unary();
+        while (true) {
+            if (accept('*')) r = node(Op::Mul, r, unary());
+            else if (accept('/')) r = node(Op::Div, r, unary());
+            else return r;
+        }
+    }
+
+    // Unary minus binds weaker than '^': -u^2 == -(u^2); 2^-1 is allowed.
+    uint32_t unary() {
+        if (accept('-')) return node(Op::Neg, unary());
+        if (accept('+')) return unary();
+        return power();
+    }
+
+    uint32_t power() {
+        uint32_t base = primary();
+        if (accept('^')) return pow_node(base, unary()); // right associative
+        return base;
+    }
+
+    uint32_t primary() {
+        skip_ws();
+        if (m_pos >= m_text.size())
+            fail("unexpected end of the expression");
+        char c = m_text[m_pos];
+        if (std::isdigit((unsigned char) c) || c == '.')
+            return number();
+        if (std::isalpha((unsigned char) c) || c == '_')
+            return identifier();
+        if (accept('(')) {
+            uint32_t r = expr();
+            expect(')', "to close '('");
+            return r;
+        }
+        fail(std::string("unexpected '") + c + "'");
+    }
+
+    uint32_t number() {
+        const char *begin = m_text.c_str() + m_pos;
+        char *end = nullptr;
+        double value = std::strtod(begin, &end);
+        if (end == begin)
+            fail("malformed number");
+        m_pos += (size_t) (end - begin);
+        return constant(value);
+    }
+
+    uint32_t identifier() {
+        size_t start = m_pos;
+        while (m_pos < m_text.size() &&
+               (std::isalnum((unsigned char) m_text[m_pos]) || m_text[m_pos] == '_'))
+            ++m_pos;
+        std::string name = m_text.substr(start, m_pos - start);
+
+        skip_ws();
+        if (m_pos < m_text.size() && m_text[m_pos] == '(') {
+            size_t name_pos = start;
+            ++m_pos;
+            std::vector<uint32_t> args;
+            if (!accept(')')) {
+                do { args.push_back(expr()); } while (accept(','));
+                expect(')', ("to close the arguments of " + name + "()").c_str());
+            }
+            return call(name, args, name_pos);
+        }
+
+        if (name == "u" || name == "v") {
+            if (!m_allow_uv) {
+                m_pos = start;
+                fail("'" + name + "' is not allowed in a constant expression");
+            }
+            return node(name == "u" ? Op::U : Op::V);
+        }
+        auto it = m_constants.find(name);
+        if (it == m_constants.end()) {
+            m_pos = start;
+            fail("unknown identifier '" + name +
+                 "' (use u, v, pi, e, a number, or declare it as a <float> property of the shape)");
+        }
+        return constant(it->second);
+    }
+
+    uint32_t call(const std::string &name, const std::vector<uint32_t> &args,
+                  size_t name_pos) {
+        static const std::map<std::string, std::pair<Op, size_t>> functions = {
+            { "sin", { Op::Sin, 1 } },   { "cos", { Op::Cos, 1 } },
+            { "tan", { Op::Tan, 1 } },   { "asin", { Op::Asin, 1 } },
+            { "acos", { Op::Acos, 1 } }, { "atan", { Op::Atan, 1 } },
+            { "atan2", { Op::Atan2, 2 } }, { "sinh", { Op::Sinh, 1 } },
+            { "cosh", { Op::Cosh, 1 } }, { "tanh", { Op::Tanh, 1 } },
+            { "exp", { Op::Exp, 1 } },   { "log", { Op::Log, 1 } },
+            { "sqrt", { Op::Sqrt, 1 } }, { "abs", { Op::Abs, 1 } },
+            { "pow", { Op::Pow, 2 } },   { "min", { Op::Min, 2 } },
+            { "max", { Op::Max, 2 } }
+        };
+        auto it = functions.find(name);
+        if (it == functions.end()) {
+            m_pos = name_pos;
+            fail("unknown function '" + name +
+                 "' (known: sin cos tan asin acos atan atan2 sinh cosh tanh exp log sqrt abs pow min max)");
+        }
+        if (args.size() != it->second.second) {
+            m_pos = name_pos;
+            fail(name + "() takes " + std::to_string(it->second.second) +
+                 " argument(s), " + std::to_string(args.size()) + " given");
+        }
+        if (it->second.first == Op::Pow)
+            return pow_node(args[0], args[1]);
+        return node(it->second.first, args[0], args.size() > 1 ? args[1] : 0);
+    }
+
+    uint32_t constant(double value) {
+        Instr in;
+        in.op = Op::Const;
+        in.c = value;
+        return emit(in);
+    }
+
+    uint32_t pow_node(uint32_t base, uint32_t exponent) {
+        const Instr &e = m_program.code[exponent];
+        if (e.op == Op::Const && e.c == std::round(e.c) && std::abs(e.c) <= 64) {
+            Instr in;
+            in.op = Op::PowInt;
+            in.a = base;
+            in.k = (int32_t) e.c;
+            return fold_or_emit(in);
+        }
+        return node(Op::Pow, base, exponent);
+    }
+
+    uint32_t node(Op op, uint32_t a = 0, uint32_t b = 0) {
+        Instr in;
+        in.op = op;
+        in.a = a;
+        in.b = b;
+        return fold_or_emit(in);
+    }
+
+    static bool is_unary(Op op) {
+        return op != Op::Add && op != Op::Sub && op != Op::Mul && op != Op::Div &&
+               op != Op::Pow && op != Op::Atan2 && op != Op::Min && op != Op::Max;
+    }
+
+    uint32_t fold_or_emit(Instr in) {
+        if (in.op == Op::U || in.op == Op::V)
+            return emit(in);
+        const auto &code = m_program.code;
+        bool a_const = code[in.a].op == Op::Const;
+        bool b_const = is_unary(in.op) || code[in.b].op == Op::Const;
+        if (a_const && b_const) {
+            double r = apply_scalar(in.op, code[in.a].c,
+                                    is_unary(in.op) ? 0.0 : code[in.b].c, in.k);
+            if (!std::isfinite(r))
+                fail("this constant subexpression is not finite (" + std::to_string(r) + ")");
+            return constant(r);
+        }
+        return emit(in);
+    }
+
+    uint32_t emit(const Instr &in) {
+        auto key = std::make_tuple((int) in.op, in.a, in.b, in.k, in.c);
+        auto it = m_cse.find(key);
+        if (it != m_cse.end())
+            return it->second;
+        if (m_program.code.size() >= MaxInstructions)
+            fail("the surface has more than " + std::to_string(MaxInstructions) +
+                 " distinct operations");
+        m_program.code.push_back(in);
+        uint32_t r = (uint32_t) m_program.code.size() - 1;
+        m_cse[key] = r;
+        return r;
+    }
+
+    static double apply_scalar(Op op, double a, double b, int k) {
+        switch (op) {
+            case Op::Add: return a + b;
+            case Op::Sub: return a - b;
+            case Op::Mul: return a * b;
+            case Op::Div: return a / b;
+            case Op::Neg: return -a;
+            case Op::PowInt: return std::pow(a, (double) k);
+            case Op::Pow: return std::pow(a, b);
+            case Op::Sin: return std::sin(a);
+            case Op::Cos: return std::cos(a);
+            case Op::Tan: return std::tan(a);
+            case Op::Asin: return std::asin(a);
+            case Op::Acos: return std::acos(a);
+            case Op::Atan: return std::atan(a);
+            case Op::Atan2: return std::atan2(a, b);
+            case Op::Sinh: return std::sinh(a);
+            case Op::Cosh: return std::cosh(a);
+            case Op::Tanh: return std::tanh(a);
+            case Op::Exp: return std::exp(a);
+            case Op::Log: return std::log(a);
+            case Op::Sqrt: return std::sqrt(a);
+            case Op::Abs: return std::abs(a);
+            case Op::Min: return std::min(a, b);
+            case Op::Max: return std::max(a, b);
+            default: return a;
+        }
+    }
+
+    std::map<std::string, double> m_constants;
+    std::map<std::tuple<int, uint32_t, uint32_t, int32_t, double>, uint32_t> m_cse;
+    Program m_program;
+    std::string m_text;
+    size_t m_pos = 0;
+    bool m_allow_uv = true;
+};
+
+// -----------------------------------------------------------------------
+//  Jets: a value with its exact partial derivatives in (u, v)
+// -----------------------------------------------------------------------
+
+/// Math that works on double and on Dr.Jit arrays alike. `Math` supplies
+/// sin, cos, ..., select for the value type.
+/// Second derivatives, stored only for Order == 2.
+template <typename T, int Order> struct JetSecond { };
+template <typename T> struct JetSecond<T, 2> { T uu, uv, vv; };
+
+template <typename T, int Order, typename Math> struct Jet : JetSecond<T, Order> {
+    T v, du, dv;           // value and first derivatives
+
+    static Jet constant(const T &c) {
+        Jet r;
+        r.v = c;
+        r.du = r.dv = T(0.0);
+        if constexpr (Order == 2) r.uu = r.uv = r.vv = T(0.0);
+        return r;
+    }
+
+    /// Chain rule for f(a) with f' = f1, f'' = f2.
+    static Jet chain(const Jet &a, const T &f, const T &f1, const T &f2) {
+        Jet r;
+        r.v = f;
+        r.du = f1 * a.du;
+        r.dv = f1 * a.dv;
+        if constexpr (Order == 2) {
+            r.uu = f2 * a.du * a.du + f1 * a.uu;
+            r.uv = f2 * a.du * a.dv + f1 * a.uv;
+            r.vv = f2 * a.dv * a.dv + f1 * a.vv;
+        } else {
+            (void) f2;
+        }
+        return r;
+    }
+
+    /// Chain rule for f(a, b) with its partials.
+    static Jet chain2(const Jet &a, const Jet &b, const T &f, const T &fa,
+                      const T &fb, const T &faa, const T &fab, const T &fbb) {
+        Jet r;
+        r.v = f;
+        r.du = fa * a.du + fb * b.du;
+        r.dv = fa * a.dv + fb * b.dv;
+        if constexpr (Order == 2) {
+            r.uu = faa * a.du * a.du + T(2.0) * fab * a.du * b.du + fbb * b.du * b.du +
+                   fa * a.uu + fb * b.uu;
+            r.uv = faa * a.du * a.dv + fab * (a.du * b.dv + a.dv * b.du) +
+                   fbb * b.du * b.dv + fa * a.uv + fb * b.uv;
+            r.vv = faa * a.dv * a.dv + T(2.0) * fab * a.dv * b.dv + fbb * b.dv * b.dv +
+                   fa * a.vv + fb * b.vv;
+        } else {
+            (void) faa; (void) fab; (void) fbb;
+        }
+        return r;
+    }
+};
+
+/// Math on double, for sampling and the per-domain iteration.
+struct ScalarMath {
+    using T = double;
+    static T sin(T x) { return std::sin(x); }
+    static T cos(T x) { return std::cos(x); }
+    static void sincos(T x, T &s, T &c) { __builtin_sincos(x, &s, &c); }
+    static T tan(T x) { return std::tan(x); }
+    static T asin(T x) { return std::asin(x); }
+    static T acos(T x) { return std::acos(x); }
+    static T atan(T x) { return std::atan(x); }
+    static T atan2(T y, T x) { return std::atan2(y, x); }
+    static T sinh(T x) { return std::sinh(x); }
+    static T cosh(T x) { return std::cosh(x); }
+    static T tanh(T x) { return std::tanh(x); }
+    static T exp(T x) { return std::exp(x); }
+    static T log(T x) { return std::log(x); }
+    static T sqrt(T x) { return std::sqrt(x); }
+    static T abs(T x) { return std::abs(x); }
+    static T sign(T x) { return x < 0 ? -1.0 : 1.0; }
+    static T select_lt(T a, T b, T x, T y) { return a < b ? x : y; }
+};
+
+/// x^k by repeated squaring: exact for negative bases, traces to a few
+/// multiplications on JIT types.
+template <typename T> T pow_int(const T &x, int k) {
+    int n = k < 0 ? -k : k;
+    T result = T(1.0), base = x;
+    while (n) {
+        if (n & 1) result = result * base;
+        n >>= 1;
+        if (n) base = base * base;
+    }
+    return k < 0 ? T(1.0) / result : result;
+}
+
+/// Evaluate the program over jets at (u, v); writes the three outputs.
+/// `regs` has room for program.size() jets (caller provides, no allocation).
+template <int Order, typename M, typename T>
+void evaluate(const Program &program, const T &u, const T &v,
+              Jet<T, Order, M> *regs, Jet<T, Order, M> out[3]) {
+    using J = Jet<T, Order, M>;
+    const T zero(0.0), one(1.0), two(2.0);
+    for (size_t i = 0; i < program.code.size(); ++i) {
+        const Instr &in = program.code[i];
+        const J &a = regs[in.a], &b = regs[in.b];
+        J &r = regs[i];
+        switch (in.op) {
+            case Op::Const: r = J::constant(T(in.c)); break;
+            case Op::U:
+                r = J::constant(u); r.du = one; break;
+            case Op::V:
+                r = J::constant(v); r.dv = one; break;
+            case Op::Add:
+                r.v = a.v + b.v; r.du = a.du + b.du; r.dv = a.dv + b.dv;
+                if constexpr (Order == 2) { r.uu = a.uu + b.uu; r.uv = a.uv + b.uv; r.vv = a.vv + b.vv; }
+                break;
+            case Op::Sub:
+                r.v = a.v - b.v; r.du = a.du - b.du; r.dv = a.dv - b.dv;
+                if constexpr (Order == 2) { r.uu = a.uu - b.uu; r.uv = a.uv - b.uv; r.vv = a.vv - b.vv; }
+                break;
+            case Op::Neg:
+                r.v = -a.v; r.du = -a.du; r.dv = -a.dv;
+                if constexpr (Order == 2) { r.uu = -a.uu; r.uv = -a.uv; r.vv = -a.vv; }
+                break;
+            case Op::Mul: {
+                J t;
+                t.v = a.v * b.v;
+                t.du = a.du * b.v + a.v * b.du;
+                t.dv = a.dv * b.v + a.v * b.dv;
+                if constexpr (Order == 2) {
+                    t.uu = a.uu * b.v + two * a.du * b.du + a.v * b.uu;
+                    t.uv = a.uv * b.v + a.du * b.dv + a.dv * b.du + a.v * b.uv;
+                    t.vv = a.vv * b.v + two * a.dv * b.dv + a.v * b.vv;
+                }
+                r = t;
+                break;
+            }
+            case Op::Div: {
+                T ib = one / b.v;
+                T q = a.v * ib;
+                r = J::chain2(a, b, q, ib, -q * ib, zero, -ib * ib, two * q * ib * ib);
+                break;
+            }
+            case Op::PowInt: {
+                int k = in.k;
+                T f = pow_int(a.v, k);
+                T f1 = k == 0 ? zero : T((double) k) * pow_int(a.v, k - 1);
+                T f2 = (k == 0 || k == 1) ? zero
+                                          : T((double) k * (k - 1)) * pow_int(a.v, k - 2);
+                r = J::chain(a, f, f1, f2);
+                break;
+            }
+            case Op::Pow: {
+                // a^b = exp(b log a), defined for a > 0
+                T la = M::log(a.v), f = M::exp(b.v * la);
+                T ia = one / a.v;
+                T fa = b.v * f * ia, fb = f * la;
+                T faa = b.v * (b.v - one) * f * ia * ia;
+                T fab = f * ia * (one + b.v * la);
+                T fbb = f * la * la;
+                r = J::chain2(a, b, f, fa, fb, faa, fab, fbb);
+                break;
+            }
+            case Op::Sin: {
+                T s, c;
+                M::sincos(a.v, s, c);
+                r = J::chain(a, s, c, -s);
+                break;
+            }
+            case Op::Cos: {
+                T s, c;
+                M::sincos(a.v, s, c);
+                r = J::chain(a, c, -s, -c);
+                break;
+            }
+            case Op::Tan: {
+                T t = M::tan(a.v), s2 = one + t * t;
+                r = J::chain(a, t, s2, two * t * s2);
+                break;
+            }
+            case Op::Asin: {
+                T q = one / M::sqrt(one - a.v * a.v);
+                r = J::chain(a, M::asin(a.v), q, a.v * q * q * q);
+                break;
+            }
+            case Op::Acos: {
+                T q = one / M::sqrt(one - a.v * a.v);
+                r = J::chain(a, M::acos(a.v), -q, -a.v * q * q * q);
+                break;
+            }
+            case Op::Atan: {
+                T q = one / (one + a.v * a.v);
+                r = J::chain(a, M::atan(a.v), q, -two * a.v * q * q);
+                break;
+            }
+            case Op::Atan2: {
+                // f(y = a, x = b)
+                T r2 = a.v * a.v + b.v * b.v, ir2 = one / r2, ir4 = ir2 * ir2;
+                r = J::chain2(a, b, M::atan2(a.v, b.v), b.v * ir2, -a.v * ir2,
+                              -two * a.v * b.v * ir4, (a.v * a.v - b.v * b.v) * ir4,
+                              two * a.v * b.v * ir4);
+                break;
+            }
+            case Op::Sinh: {
+                T s = M::sinh(a.v), c = M::cosh(a.v);
+                r = J::chain(a, s, c, s);
+                break;
+            }
+            case Op::Cosh: {
+                T s = M::sinh(a.v), c = M::cosh(a.v);
+                r = J::chain(a, c, s, c);
+                break;
+            }
+            case Op::Tanh: {
+                T t = M::tanh(a.v), s2 = one - t * t;
+                r = J::chain(a, t, s2, -two * t * s2);
+                break;
+            }
+            case Op::Exp: {
+                T e = M::exp(a.v);
+                r = J::chain(a, e, e, e);
+                break;
+            }
+            case Op::Log: {
+                T ia = one / a.v;
+                r = J::chain(a, M::log(a.v), ia, -ia * ia);
+                break;
+            }
+            case Op::Sqrt: {
+                T s = M::sqrt(a.v), h = T(0.5) / s;
+                r = J::chain(a, s, h, -h / (two * a.v));
+                break;
+            }
+            case Op::Abs: {
+                T sg = M::sign(a.v);
+                r = J::chain(a, M::abs(a.v), sg, zero);
+                break;
+            }
+            case Op::Min:
+            case Op::Max: {
+                // pick the jet of the smaller (larger) operand, component-wise
+                bool is_min = in.op == Op::Min;
+                const T &lhs = is_min ? a.v : b.v, &rhs = is_min ? b.v : a.v;
+                J t;
+                t.v = M::select_lt(lhs, rhs, a.v, b.v);
+                t.du = M::select_lt(lhs, rhs, a.du, b.du);
+                t.dv = M::select_lt(lhs, rhs, a.dv, b.dv);
+                if constexpr (Order == 2) {
+                    t.uu = M::select_lt(lhs, rhs, a.uu, b.uu);
+                    t.uv = M::select_lt(lhs, rhs, a.uv, b.uv);
+                    t.vv = M::select_lt(lhs, rhs, a.vv, b.vv);
+                }
+                r = t;
+                break;
+            }
+        }
+    }
+    for (int c = 0; c < 3; ++c)
+        out[c] = regs[program.out[c]];
+}
+
+} // namespace vecsurf

@@ -1,0 +1,711 @@
+#include <mitsuba/core/fwd.h>
+#include <mitsuba/core/properties.h>
+#include <mitsuba/core/transform.h>
+#include <mitsuba/core/util.h>
+#include <mitsuba/render/fwd.h>
+#include <mitsuba/render/interaction.h>
+#include <mitsuba/render/shape.h>
+
+#include "domain_iteration.h"
+
+NAMESPACE_BEGIN(mitsuba)
+
+/**!
+
+.. _shape-vectorsurface:
+
+Vector-defined surface (:monosp:`vectorsurface`)
+------------------------------------------------
+
+A surface given in vector (parametric) form F(u, v) = (x(u, v), y(u, v), z(u, v)),
+rendered exactly: rays are intersected with the formula itself, not with a
+tessellation. The method is Gusyatin and Semikin (2008): the surface is sampled
+with a step set by the angular error ``gamma`` and the viewing distance
+``min_distance``, the samples are sorted into an octree of box domains, a domain is
+split until the surface has at most one extremum along each axis inside it, face
+neighbours are added so that no domain is missed, and inside each domain a Newton
+iteration solves o + t d = F(u, v).
+
+.. pluginparameters::
+
+ * - x, y, z
+   - |string|
+   - The coordinates of F as expressions in ``u`` and ``v``: numbers, ``pi``, ``e``,
+     the shape's other ``float`` properties by name, ``+ - * / ^`` (power, right
+     associative), unary minus, parentheses, and the functions ``sin cos tan asin
+     acos atan atan2(y, x) sinh cosh tanh exp log sqrt abs pow(a, b) min(a, b)
+     max(a, b)``. (Required)
+
+ * - u_min, u_max, v_min, v_max
+   - |float| or |string|
+   - The parameter ranges; a string holds a constant expression such as ``2*pi``.
+     (Default: 0 and 1 for both parameters)
+
+ * - (any other name)
+   - |float|
+   - A named constant usable in x, y, z and in the ranges (for example ``R``, ``r``).
+
+ * - gamma
+   - |float|
+   - Angular error of the visualization system in radians: the surface may move by
+     at most ``gamma * min_distance`` between two neighbouring samples, eq. (3).
+     (Default: 2^-10 = 0.000977)
+
+ * - min_distance
+   - |float|
+   - L_min, the smallest distance from which the surface will be viewed, in world
+     units. Sets the sampling step dp = L_min gamma / max(|F_u| + |F_v|).
+     Hits are exact whatever its value: it only sets how finely the domains are
+     classified. (Default: the diagonal of the surface's bounding box)
+
+ * - max_depth
+   - |int|
+   - Deepest level of the octree, 1 to 20. Domains around singular points (a pole,
+     a cone's apex) may never meet the split criterion; they stop here, and
+     ``str(shape)`` reports how many did. (Default: 10)
+
+ * - neighbors
+   - |bool|
+   - Stage 3 of the method: add the face neighbours of every domain that holds the
+     surface. (Default: |true|)
+
+ * - split
+   - |string|
+   - Split criterion. ``extrema``: the paper's, split while p_x OR p_y OR p_z.
+     ``extrema+normals``: the paper's, or while the normals inside the domain spread
+     beyond a cone of half-angle ``max_normal_angle``. (Default: ``extrema+normals``)
+
+ * - max_normal_angle
+   - |float|
+   - Half-angle in radians of the normal cone for ``split="extrema+normals"``.
+     (Default: 0.25)
+
+ * - max_samples
+   - |int|
+   - Refuse a sampling step that needs more samples than this. (Default: 16777216)
+
+ * - flip_normals
+   - |bool|
+   - Flip the normal F_u x F_v. (Default: |false|)
+
+ * - to_world
+   - |transform|
+   - Object to world transformation: any affine map, non-uniform scales and shears
+     included. The tree is built in world space. (Default: none)
+   - |exposed|
+
+The hit carries (u, v) in ``prim_uv``; ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
+F_u x F_v normalized, ``dp_du``/``dp_dv`` are the derivatives with respect to that
+``uv``, and ``dn_du``/``dn_dv`` come from exact second derivatives when the ray
+flags ask for them. Each leaf domain that holds the surface is one primitive of the
+scene's Embree BVH. In the ``llvm_*`` variants a direct call of
+``shape.ray_intersect_preliminary(ray)`` walks the whole classification tree and
+returns the scene's hit; in the ``scalar_*`` variants it tests domain ``prim_index``
+only, as Embree does. The ``cuda_*`` variants cannot trace it (see below).
+
+.. tabs::
+    .. code-tab:: xml
+
+        <shape type="vectorsurface">
+            <string name="x" value="(R + r*cos(v)) * cos(u)"/>
+            <string name="y" value="(R + r*cos(v)) * sin(u)"/>
+            <string name="z" value="r*sin(v)"/>
+            <float name="u_min" value="0"/> <string name="u_max" value="2*pi"/>
+            <float name="v_min" value="0"/> <string name="v_max" value="2*pi"/>
+            <float name="R" value="1"/> <float name="r" value="0.35"/>
+            <bsdf type="roughconductor"/>
+        </shape>
+ */
+
+template <typename Float_> struct JitMath {
+    using T = Float_;
+    static T sin(const T &x) { return dr::sin(x); }
+    static T cos(const T &x) { return dr::cos(x); }
+    static void sincos(const T &x, T &s, T &c) { std::tie(s, c) = dr::sincos(x); }
+    static T tan(const T &x) { return dr::tan(x); }
+    static T asin(const T &x) { return dr::asin(x); }
+    static T acos(const T &x) { return dr::acos(x); }
+    static T atan(const T &x) { return dr::atan(x); }
+    static T atan2(const T &y, const T &x) { return dr::atan2(y, x); }
+    static T sinh(const T &x) { return dr::sinh(x); }
+    static T cosh(const T &x) { return dr::cosh(x); }
+    static T tanh(const T &x) { return dr::tanh(x); }
+    static T exp(const T &x) { return dr::exp(x); }
+    static T log(const T &x) { return dr::log(x); }
+    static T sqrt(const T &x) { return dr::sqrt(x); }
+    static T abs(const T &x) { return dr::abs(x); }
+    static T sign(const T &x) { return dr::select(x < 0.f, T(-1.f), T(1.f)); }
+    static T select_lt(const T &a, const T &b, const T &x, const T &y) {
+        return dr::select(a < b, x, y);
+    }
+};
+
+template <typename Float, typename Spectrum>
+class VectorSurface final : public Shape<Float, Spectrum> {
+public:
+    MI_IMPORT_BASE(Shape, m_to_world, m_is_instance, m_shape_type, initialize, mark_dirty,
+                   get_children_string)
+    MI_IMPORT_TYPES()
+
+    using typename Base::ScalarSize;
+    using typename Base::ScalarIndex;
+
+    VectorSurface(const Properties &props) : Base(props) {
+        if constexpr (dr::is_cuda_v<Float>)
+            Throw("vectorsurface: the cuda_* variants cannot trace this shape: Mitsuba 3.9.1 "
+                  "has OptiX intersection programs only for its built-in shapes, none for a "
+                  "shape built outside Mitsuba. Use a CPU variant: llvm_ad_rgb, llvm_ad_mono, "
+                  "llvm_ad_spectral (and _polarized), or scalar_rgb, scalar_spectral, "
+                  "scalar_spectral_polarized.");
+
+        m_flip_normals = props.get<bool>("flip_normals", false);
+        read_surface(props);
+        read_tree_parameters(props);
+        m_explicit_min_distance = props.has_property("min_distance");
+        if (m_explicit_min_distance)
+            m_params.min_distance = props.get<ScalarFloat>("min_distance");
+        if (m_explicit_min_distance &&
+            !(m_params.min_distance > 0 && std::isfinite(m_params.min_distance)))
+            Throw("vectorsurface: 'min_distance' must be a finite number > 0 (it is %f): "
+                  "the smallest distance from which the surface is viewed, in world units",
+                  m_params.min_distance);
+        build();
+        initialize();
+    }
+
+    // =============================================================
+    //! @{ \name Construction: the surface language and the tree
+    // =============================================================
+
+    static bool is_reserved(std::string_view name) {
+        static const char *reserved[] = { "x", "y", "z", "u_min", "u_max", "v_min", "v_max",
+                                          "gamma", "min_distance", "max_depth", "neighbors",
+                                          "split", "max_normal_angle", "max_samples",
+                                          "flip_normals", "to_world" };
+        for (const char *r : reserved)
+            if (name == r) return true;
+        return false;
+    }
+
+    void read_surface(const Properties &props) {
+        using PType = Properties::Type;
+        std::map<std::string, double> constants = { { "pi", dr::Pi<double> },
+                                                     { "e", dr::E<double> } };
+        for (auto &k : props) {
+            std::string name(k.name());
+            if (is_reserved(name) || (k.type() != PType::Float && k.type() != PType::Integer))
+                continue;
+            if (name == "u" || name == "v" || name == "pi" || name == "e")
+                Throw("vectorsurface: the property '%s' has a reserved name (u, v, pi and e "
+                      "are built in); rename it", name);
+            double value = k.type() == PType::Float ? (double) k.template get<double>()
+                                                    : (double) k.template get<int64_t>();
+            if (!std::isfinite(value))
+                Throw("vectorsurface: the constant '%s' is not finite (%f)", name, value);
+            constants[name] = value;
+        }
+
+        vecsurf::Parser parser(constants);
+        auto range = [&](const char *name, double def) -> double {
+            if (!props.has_property(name)) return def;
+            double value;
+            if (props.type(name) == PType::String) {
+                std::string text = props.get<std::string>(name);
+                try {
+                    value = parser.parse_constant(text);
+                } catch (const vecsurf::ExpressionError &e) {
+                    Throw("vectorsurface: parameter '%s': %s", name, e.what());
+                }
+            } else if (props.type(name) == PType::Integer) {
+                value = (double) props.get<int64_t>(name);
+            } else {
+                value = (double) props.get<double>(name);
+            }
+            if (!std::isfinite(value))
+                Throw("vectorsurface: parameter '%s' is not finite (%f)", name, value);
+            return value;
+        };
+        m_surface.u_min = range("u_min", 0.0);
+        m_surface.u_max = range("u_max", 1.0);
+        m_surface.v_min = range("v_min", 0.0);
+        m_surface.v_max = range("v_max", 1.0);
+        if (!(m_surface.u_min < m_surface.u_max))
+            Throw("vectorsurface: 'u_min' (%f) must be smaller than 'u_max' (%f)",
+                  m_surface.u_min, m_surface.u_max);
+        if (!(m_surface.v_min < m_surface.v_max))
+            Throw("vectorsurface: 'v_min' (%f) must be smaller than 'v_max' (%f)",
+                  m_surface.v_min, m_surface.v_max);
+
+        const char *names[3] = { "x", "y", "z" };
+        for (int i = 0; i < 3; ++i) {
+            if (!props.has_property(names[i]))
+                Throw("vectorsurface: parameter '%s' is missing: give the %s coordinate of "
+                      "the surface as <string name=\"%s\" value=\"...\"/>, an expression in u "
+                      "and v", names[i], names[i], names[i]);
+            if (props.type(names[i]) != PType::String)
+                Throw("vectorsurface: parameter '%s' must be a string holding an "
+                      "expression in u and v", names[i]);
+            m_expr[i] = props.get<std::string>(names[i]);
+            try {
+                parser.program().out[i] = parser.parse(m_expr[i]);
+            } catch (const vecsurf::ExpressionError &e) {
+                Throw("vectorsurface: parameter '%s': %s", names[i], e.what());
+            }
+        }
+        m_surface.program = parser.program();
+    }
+
+    void read_tree_parameters(const Properties &props) {
+        m_params.gamma = props.get<ScalarFloat>("gamma", (ScalarFloat) std::ldexp(1.0, -10));
+        if (!(m_params.gamma > 0 && m_params.gamma < 1))
+            Throw("vectorsurface: 'gamma' must lie in (0, 1) radians (it is %f): the "
+                  "angular error of the visualization system, e.g. 0.000977 (2^-10)",
+                  m_params.gamma);
+        m_params.max_depth = (int) props.get<int64_t>("max_depth", 10);
+        if (m_params.max_depth < 1 || m_params.max_depth > 20)
+            Throw("vectorsurface: 'max_depth' must lie in [1, 20] (it is %d)",
+                  m_params.max_depth);
+        m_params.neighbors = props.get<bool>("neighbors", true);
+        std::string split = props.get<std::string>("split", "extrema+normals");
+        if (split == "extrema")
+            m_params.split = vecsurf::SplitCriterion::Extrema;
+        else if (split == "extrema+normals")
+            m_params.split = vecsurf::SplitCriterion::ExtremaNormals;
+        else
+            Throw("vectorsurface: 'split' must be \"extrema\" or \"extrema+normals\" "
+                  "(it is \"%s\")", split);
+        m_params.max_normal_angle = props.get<ScalarFloat>("max_normal_angle", 0.25f);
+        if (!(m_params.max_normal_angle > 0 && m_params.max_normal_angle < dr::Pi<double>))
+            Throw("vectorsurface: 'max_normal_angle' must lie in (0, pi) radians (it is %f)",
+                  m_params.max_normal_angle);
+        int64_t max_samples = props.get<int64_t>("max_samples", 1ll << 24);
+        if (max_samples < 9)
+            Throw("vectorsurface: 'max_samples' must be at least 9 (it is %d)", max_samples);
+        m_params.max_samples = (uint64_t) max_samples;
+    }
+
+    /// Build the classification tree for the current to_world.
+    void build() {
+        ScalarAffineTransform4f M = m_to_world.scalar();
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 4; ++c)
+                m_surface.to_world[r][c] = (double) M.matrix(r, c);
+
+        vecsurf::TreeParameters params = m_params;
+        try {
+            vecsurf::TreeBuilder::detect_wrap(m_surface);
+            if (!m_explicit_min_distance)
+                params.min_distance = bbox_diagonal_estimate();
+            m_tree = vecsurf::TreeBuilder(m_surface, params).build();
+        } catch (const vecsurf::TreeError &e) {
+            Throw("vectorsurface: %s", e.what());
+        }
+        m_min_distance_used = params.min_distance;
+        m_iteration = std::make_unique<vecsurf::DomainIteration>(m_surface, m_tree);
+        m_surface_area = integrate_area();
+        m_has_singular = find_singular();
+    }
+
+    double bbox_diagonal_estimate() const {
+        const int G = 65;
+        vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+        for (int i = 0; i < G; ++i)
+            for (int j = 0; j < G; ++j) {
+                vecsurf::Vec3 p = m_surface.eval(
+                    m_surface.u_min + (m_surface.u_max - m_surface.u_min) * i / (G - 1),
+                    m_surface.v_min + (m_surface.v_max - m_surface.v_min) * j / (G - 1)).p;
+                if (!std::isfinite(p.x + p.y + p.z))
+                    throw vecsurf::TreeError(
+                        "the surface is not finite everywhere on its parameter ranges: an "
+                        "expression is undefined there (sqrt or log of a negative value, "
+                        "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
+                for (int a = 0; a < 3; ++a) {
+                    lo[a] = std::min(lo[a], p[a]);
+                    hi[a] = std::max(hi[a], p[a]);
+                }
+            }
+        double d = vecsurf::norm(hi - lo);
+        if (!(d > 0) || !std::isfinite(d))
+            throw vecsurf::TreeError("the bounding box of the surface is degenerate or infinite");
+        return d;
+    }
+
+    /// Surface area by 4-point Gauss-Legendre on a 64 x 64 grid of cells.
+    double integrate_area() const {
+        const int C = 64;
+        const double x[4] = { -0.8611363115940526, -0.3399810435848563,
+                              0.3399810435848563, 0.8611363115940526 };
+        const double w[4] = { 0.3478548451374538, 0.6521451548625461,
+                              0.6521451548625461, 0.3478548451374538 };
+        double du = (m_surface.u_max - m_surface.u_min) / C,
+               dv = (m_surface.v_max - m_surface.v_min) / C, area = 0;
+        for (int i = 0; i < C; ++i)
+            for (int j = 0; j < C; ++j)
+                for (int a = 0; a < 4; ++a)
+                    for (int b = 0; b < 4; ++b) {
+                        double u = m_surface.u_min + du * (i + 0.5 + 0.5 * x[a]),
+                               v = m_surface.v_min + dv * (j + 0.5 + 0.5 * x[b]);
+                        vecsurf::SurfacePoint s = m_surface.eval(u, v);
+                        area += w[a] * w[b] * vecsurf::norm(vecsurf::cross(s.fu, s.fv));
+                    }
+        return area * du * dv * 0.25;
+    }
+
+    /// Does F_u x F_v vanish somewhere (poles, apices, degenerate edges)?
+    bool find_singular() const {
+        const int G = 129;
+        for (int i = 0; i < G; ++i)
+            for (int j = 0; j < G; ++j) {
+                vecsurf::SurfacePoint s = m_surface.eval(
+                    m_surface.u_min + (m_surface.u_max - m_surface.u_min) * i / (G - 1),
+                    m_surface.v_min + (m_surface.v_max - m_surface.v_min) * j / (G - 1));
+                double n = vecsurf::norm(vecsurf::cross(s.fu, s.fv)),
+                       l = vecsurf::norm(s.fu) * vecsurf::norm(s.fv);
+                if (!(n > 1e-6 * l) || l == 0) return true;
+            }
+        return false;
+    }
+
+    void traverse(TraversalCallback *cb) override {
+        Base::traverse(cb);
+        cb->put("to_world", m_to_world, ParamFlags::NonDifferentiable);
+    }
+
+    void parameters_changed(const std::vector<std::string> &keys) override {
+        if (keys.empty() || string::contains(keys, "to_world")) {
+            if constexpr (dr::is_llvm_v<Float>)
+                dr::sync_thread();  // running kernels may still read the tree
+            m_to_world = m_to_world.value().update();
+            build();
+            mark_dirty();
+        }
+        Base::parameters_changed(keys);
+    }
+
+    //! @}
+    // =============================================================
+
+    // =============================================================
+    //! @{ \name Bounding boxes and area
+    // =============================================================
+
+    static ScalarBoundingBox3f to_bbox(const vecsurf::Box &b) {
+        ScalarBoundingBox3f r;
+        for (int a = 0; a < 3; ++a) {
+            // Round outwards: Embree must never cull a box the surface touches
+            r.min[a] = std::nextafter((float) b.lo[a], -std::numeric_limits<float>::infinity());
+            r.max[a] = std::nextafter((float) b.hi[a], std::numeric_limits<float>::infinity());
+        }
+        return r;
+    }
+
+    ScalarBoundingBox3f bbox() const override { return to_bbox(m_tree.nodes[0].box); }
+
+    ScalarBoundingBox3f bbox(ScalarIndex index) const override {
+        return to_bbox(m_tree.domains[index].box.expanded(m_tree.margin));
+    }
+
+    ScalarSize primitive_count() const override { return (ScalarSize) m_tree.domains.size(); }
+
+    Float surface_area() const override { return Float((ScalarFloat) m_surface_area); }
+
+    bool has_flipped_normals() const override { return m_flip_normals; }
+
+    //! @}
+    // =============================================================
+
+    // =============================================================
+    //! @{ \name Ray tracing routines
+    // =============================================================
+
+    template <typename FloatP, typename Ray3fP>
+    std::tuple<dr::mask_t<FloatP>, FloatP, Point<FloatP, 2>, dr::uint32_array_t<FloatP>,
+               dr::uint32_array_t<FloatP>>
+    ray_intersect_preliminary_impl(const Ray3fP &ray, ScalarIndex prim_index,
+                                   dr::mask_t<FloatP> active) const {
+        using MaskP = dr::mask_t<FloatP>;
+        using UInt32P = dr::uint32_array_t<FloatP>;
+        using Point2fP = Point<FloatP, 2>;
+
+        if constexpr (dr::is_jit_v<FloatP>) {
+            // A direct call (Embree never calls the JIT version): walk the tree
+            return intersect_tree_jit<FloatP>(ray, active);
+        } else if constexpr (dr::is_array_v<FloatP>) {
+            // An Embree packet: the same scalar iteration, lane by lane
+            FloatP t = dr::Infinity<FloatP>;
+            Point2fP uv = dr::zeros<Point2fP>();
+            MaskP hit = false;
+            for (size_t i = 0; i < dr::size_v<FloatP>; ++i) {
+                if (!active.entry(i)) continue;
+                vecsurf::RayD r = to_double(ray, i);
+                vecsurf::Hit h = m_iteration->intersect_domain(r, (uint32_t) prim_index);
+                if (!h.valid()) continue;
+                t.entry(i) = (dr::scalar_t<FloatP>) h.t;
+                uv.x().entry(i) = (dr::scalar_t<FloatP>) h.u;
+                uv.y().entry(i) = (dr::scalar_t<FloatP>) h.v;
+                hit.entry(i) = true;
+            }
+            return { hit, t, uv, UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
+        } else {
+            if (!active)
+                return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
+            vecsurf::Hit h = m_iteration->intersect_domain(to_double(ray), (uint32_t) prim_index);
+            if (!h.valid())
+                return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
+            return { true, (FloatP) h.t, Point2fP((FloatP) h.u, (FloatP) h.v),
+                     (uint32_t) -1, (uint32_t) prim_index };
+        }
+    }
+
+    template <typename FloatP, typename Ray3fP>
+    dr::mask_t<FloatP> ray_test_impl(const Ray3fP &ray, ScalarIndex prim_index,
+                                     dr::mask_t<FloatP> active) const {
+        return std::get<0>(ray_intersect_preliminary_impl<FloatP>(ray, prim_index, active));
+    }
+
+    MI_SHAPE_DEFINE_RAY_INTERSECT_METHODS()
+
+    SurfaceInteraction3f compute_surface_interaction(const Ray3f &ray,
+                                                     const PreliminaryIntersection3f &pi,
+                                                     uint32_t ray_flags,
+                                                     uint32_t recursion_depth,
+                                                     Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        (void) ray;
+        if (!m_is_instance && recursion_depth > 0)
+            return dr::zeros<SurfaceInteraction3f>();
+
+        bool need_dn = has_flag(ray_flags, RayFlags::dNSdUV) ||
+                       has_flag(ray_flags, RayFlags::dNGdUV);
+
+        Float u = pi.prim_uv.x(), v = pi.prim_uv.y();
+        WorldJets J = need_dn ? world_jets<2>(u, v) : world_jets<1>(u, v);
+
+        Vector3f N = dr::cross(J.fu, J.fv);
+        if (m_has_singular) {
+            // Where F_u x F_v vanishes (a pole), take the normal a hair inside
+            Float eps_u = (ScalarFloat) (1e-4 * (m_surface.u_max - m_surface.u_min)),
+                  eps_v = (ScalarFloat) (1e-4 * (m_surface.v_max - m_surface.v_min));
+            Float cu = (ScalarFloat) (0.5 * (m_surface.u_min + m_surface.u_max)),
+                  cv = (ScalarFloat) (0.5 * (m_surface.v_min + m_surface.v_max));
+            Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
+                  v2 = v + dr::select(v < cv, eps_v, -eps_v);
+            WorldJets K = world_jets<1>(u2, v2);
+            Vector3f N2 = dr::cross(K.fu, K.fv);
+            Mask singular = dr::squared_norm(N) <=
+                            1e-12f * dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
+            N = dr::select(singular, N2, N);
+        }
+        Float inv_len = dr::rcp(dr::norm(N));
+        Normal3f n(N * inv_len);
+        if (m_flip_normals)
+            n = -n;
+
+        ScalarFloat su = (ScalarFloat) (m_surface.u_max - m_surface.u_min),
+                    sv = (ScalarFloat) (m_surface.v_max - m_surface.v_min);
+
+        SurfaceInteraction3f si = dr::zeros<SurfaceInteraction3f>();
+        si.t = dr::select(active, pi.t, dr::Infinity<Float>);
+        si.p = J.p;
+        si.n = n;
+        si.sh_frame.n = n;
+        si.uv = Point2f((u - (ScalarFloat) m_surface.u_min) / su,
+                        (v - (ScalarFloat) m_surface.v_min) / sv);
+        si.dp_du = J.fu * su;
+        si.dp_dv = J.fv * sv;
+        if (need_dn) {
+            // Weingarten: d(N/|N|) = (dN - n (n . dN)) / |N|, with dN from F_uu, F_uv, F_vv
+            Vector3f n_raw = N * inv_len;
+            Vector3f Nu = dr::cross(J.fuu, J.fv) + dr::cross(J.fu, J.fuv),
+                     Nv = dr::cross(J.fuv, J.fv) + dr::cross(J.fu, J.fvv);
+            Vector3f dn_du = (Nu - n_raw * dr::dot(n_raw, Nu)) * inv_len * su,
+                     dn_dv = (Nv - n_raw * dr::dot(n_raw, Nv)) * inv_len * sv;
+            ScalarFloat s = m_flip_normals ? -1.f : 1.f;
+            si.dn_du = dn_du * s;
+            si.dn_dv = dn_dv * s;
+        }
+        si.prim_index = pi.prim_index;
+        si.shape = this;
+        si.instance = nullptr;
+        return si;
+    }
+
+    //! @}
+    // =============================================================
+
+    std::string to_string() const override {
+        const auto &s = m_tree.stats;
+        std::ostringstream oss;
+        oss << "VectorSurface[" << std::endl
+            << "  x = \"" << m_expr[0] << "\"," << std::endl
+            << "  y = \"" << m_expr[1] << "\"," << std::endl
+            << "  z = \"" << m_expr[2] << "\"," << std::endl
+            << "  u = [" << m_surface.u_min << ", " << m_surface.u_max << "]"
+            << (m_surface.wrap_u ? " (wraps)" : "") << "," << std::endl
+            << "  v = [" << m_surface.v_min << ", " << m_surface.v_max << "]"
+            << (m_surface.wrap_v ? " (wraps)" : "") << "," << std::endl
+            << "  gamma = " << m_params.gamma << "," << std::endl
+            << "  min_distance = " << m_min_distance_used
+            << (m_explicit_min_distance ? "" : " (default: bounding box diagonal)") << ","
+            << std::endl
+            << "  split = " << (m_params.split == vecsurf::SplitCriterion::Extrema
+                                    ? "extrema" : "extrema+normals") << "," << std::endl
+            << "  neighbors = " << (m_params.neighbors ? "true" : "false") << "," << std::endl
+            << "  samples = " << s.samples << " (" << s.samples_u << " x " << s.samples_v
+            << ")," << std::endl
+            << "  dp = " << s.dp << "," << std::endl
+            << "  depth = " << s.depth << " (max_depth = " << m_params.max_depth << "),"
+            << std::endl
+            << "  nodes = " << s.nodes << "," << std::endl
+            << "  leaves = " << s.leaves << "," << std::endl
+            << "  surface_leaves = " << s.surface_leaves << "," << std::endl
+            << "  neighbor_leaves = " << s.neighbor_leaves << "," << std::endl
+            << "  max_depth_leaves = " << s.max_depth_leaves << "," << std::endl
+            << "  domains = " << m_tree.domains.size() << "," << std::endl
+            << "  pieces = " << s.pieces << "," << std::endl
+            << "  build_time = " << s.build_seconds << " s (step " << s.stage_seconds[0]
+            << ", sampling " << s.stage_seconds[1] << ", extrema " << s.stage_seconds[2]
+            << ", octree " << s.stage_seconds[3] << ", pieces " << s.stage_seconds[4]
+            << ", neighbours " << s.stage_seconds[5] << ")," << std::endl
+            << "  tree_memory = " << s.memory_bytes << " bytes," << std::endl
+            << "  surface_area = " << m_surface_area << "," << std::endl
+            << "  to_world = " << string::indent(m_to_world, 13) << "," << std::endl
+            << "  " << string::indent(get_children_string()) << std::endl
+            << "]";
+        return oss.str();
+    }
+
+    MI_DECLARE_CLASS(VectorSurface)
+
+private:
+    struct WorldJets {
+        Point3f p;
+        Vector3f fu, fv, fuu, fuv, fvv;
+    };
+
+    /// F and its derivatives in world space, on the variant's own types.
+    template <int Order> WorldJets world_jets(const Float &u, const Float &v) const {
+        using J = vecsurf::Jet<Float, Order, JitMath<Float>>;
+        J out[3];
+        if constexpr (dr::is_jit_v<Float>) {
+            std::vector<J> regs(m_surface.program.size());
+            vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, u, v, regs.data(), out);
+        } else {
+            thread_local std::vector<J> regs;
+            if (regs.size() < m_surface.program.size()) regs.resize(m_surface.program.size());
+            Float uw = (Float) m_surface.wrap_u_value(u), vw = (Float) m_surface.wrap_v_value(v);
+            vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, uw, vw, regs.data(), out);
+        }
+        const AffineTransform4f &M = m_to_world.value();
+        WorldJets w;
+        w.p = M * Point3f(out[0].v, out[1].v, out[2].v);
+        w.fu = M * Vector3f(out[0].du, out[1].du, out[2].du);
+        w.fv = M * Vector3f(out[0].dv, out[1].dv, out[2].dv);
+        if constexpr (Order == 2) {
+            w.fuu = M * Vector3f(out[0].uu, out[1].uu, out[2].uu);
+            w.fuv = M * Vector3f(out[0].uv, out[1].uv, out[2].uv);
+            w.fvv = M * Vector3f(out[0].vv, out[1].vv, out[2].vv);
+        }
+        return w;
+    }
+
+    template <typename Ray3fP> static vecsurf::RayD to_double(const Ray3fP &ray, size_t i) {
+        vecsurf::RayD r;
+        for (int a = 0; a < 3; ++a) {
+            r.o[a] = (double) ray.o[a].entry(i);
+            r.d[a] = (double) ray.d[a].entry(i);
+        }
+        r.maxt = (double) ray.maxt.entry(i);
+        return r;
+    }
+
+    static vecsurf::RayD to_double(const ScalarRay3f &ray) {
+        vecsurf::RayD r;
+        for (int a = 0; a < 3; ++a) {
+            r.o[a] = (double) ray.o[a];
+            r.d[a] = (double) ray.d[a];
+        }
+        r.maxt = (double) ray.maxt;
+        return r;
+    }
+
+    /// Read a JIT array to the host (broadcasting a width-1 array to n entries).
+    template <typename T> static std::vector<dr::scalar_t<T>> to_host(const T &x, size_t n) {
+        auto a = dr::detach(x);
+        dr::make_opaque(a);
+        dr::sync_thread();
+        std::vector<dr::scalar_t<T>> out(n);
+        size_t w = dr::width(a);
+        if (w == 1) {
+            dr::scalar_t<T> value;
+            dr::store(&value, a);
+            std::fill(out.begin(), out.end(), value);
+        } else {
+            dr::store(out.data(), a);
+        }
+        return out;
+    }
+
+    template <typename FloatP, typename Ray3fP>
+    std::tuple<dr::mask_t<FloatP>, FloatP, Point<FloatP, 2>, dr::uint32_array_t<FloatP>,
+               dr::uint32_array_t<FloatP>>
+    intersect_tree_jit(const Ray3fP &ray, dr::mask_t<FloatP> active) const {
+        using UInt32P = dr::uint32_array_t<FloatP>;
+        using UInt32D = dr::detached_t<UInt32P>;
+        using FloatD = dr::detached_t<FloatP>;
+        size_t n = dr::width(ray.o, ray.d, ray.maxt, active);
+        std::vector<std::vector<float>> c;
+        for (int a = 0; a < 3; ++a) c.push_back(to_host(ray.o[a], n));
+        for (int a = 0; a < 3; ++a) c.push_back(to_host(ray.d[a], n));
+        std::vector<float> maxt = to_host(ray.maxt, n);
+        std::vector<uint32_t> act = to_host(dr::select(active, UInt32D(1), UInt32D(0)), n);
+
+        std::vector<float> t(n, dr::Infinity<float>), u(n, 0.f), v(n, 0.f);
+        std::vector<uint32_t> valid(n, 0), prim(n, 0);
+        auto work = [&](size_t b, size_t e) {
+            for (size_t i = b; i < e; ++i) {
+                if (!act[i]) continue;
+                vecsurf::RayD r;
+                r.o = vecsurf::Vec3(c[0][i], c[1][i], c[2][i]);
+                r.d = vecsurf::Vec3(c[3][i], c[4][i], c[5][i]);
+                r.maxt = maxt[i];
+                vecsurf::Hit h = m_iteration->intersect_tree(r);
+                if (!h.valid()) continue;
+                t[i] = (float) h.t;
+                u[i] = (float) h.u;
+                v[i] = (float) h.v;
+                valid[i] = 1;
+                prim[i] = h.domain;
+            }
+        };
+        size_t threads = std::max(1u, std::thread::hardware_concurrency());
+        if (n < 1024) threads = 1;
+        std::vector<std::thread> pool;
+        for (size_t k = 0; k < threads; ++k)
+            pool.emplace_back(work, n * k / threads, n * (k + 1) / threads);
+        for (auto &th : pool) th.join();
+
+        FloatP tt = FloatP(dr::load<FloatD>(t.data(), n));
+        Point<FloatP, 2> uv(FloatP(dr::load<FloatD>(u.data(), n)),
+                            FloatP(dr::load<FloatD>(v.data(), n)));
+        UInt32P vv = UInt32P(dr::load<UInt32D>(valid.data(), n));
+        UInt32P pp = UInt32P(dr::load<UInt32D>(prim.data(), n));
+        return { vv != 0u, tt, uv, UInt32P((uint32_t) -1), pp };
+    }
+
+    vecsurf::Surface m_surface;
+    vecsurf::TreeParameters m_params;
+    vecsurf::Tree m_tree;
+    std::unique_ptr<vecsurf::DomainIteration> m_iteration;
+    std::string m_expr[3];
+    double m_surface_area = 0;
+    double m_min_distance_used = 0;
+    bool m_explicit_min_distance = false;
+    bool m_has_singular = false;
+    bool m_flip_normals = false;
+
+    MI_TRAVERSE_CB(Base)
+};
+
+MI_EXPORT_PLUGIN(VectorSurface)
+NAMESPACE_END(mitsuba)

@@ -1,0 +1,3 @@
+from vecsurf.cli import main
+
+raise SystemExit(main())
