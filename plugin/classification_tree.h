@@ -23,6 +23,7 @@
 #include <chrono>
 #include <cstring>
 #include <functional>
+#include <mutex>
 #include <numeric>
 #include <sstream>
 #include <thread>
@@ -77,7 +78,9 @@ struct Piece {
     double cu, cv;              ///< its centre, the first seed
     Vec3 pc;                    ///< F(cu, cv)
     double pinv[2][3];          ///< least-squares inverse of [F_u F_v] at the centre
+    Vec3 fu, fv, fuu, fuv, fvv; ///< Taylor model of F at the centre, for the seeds
     Vec3 n0;                    ///< mean unit normal (zero if undefined)
+    double sin_spread;          ///< sine of the widest angle between a normal and n0
     double h0, h1;              ///< n0 . F over the piece, padded
     Box aabb;                   ///< bounds of the piece, padded
 };
@@ -258,6 +261,9 @@ private:
     //  Stage 2, task 1: the samples (9)-(10)
     // ---------------------------------------------------------------
 
+    /// Bound on how far the normal turns between two neighbouring samples
+    double m_normal_step = 0;
+
     double u_of(uint32_t k) const { return m_s.u_min + m_du * k; }
     double v_of(uint32_t l) const { return m_s.v_min + m_dv * l; }
 
@@ -348,11 +354,24 @@ private:
     void count_extrema() {
         size_t n = (size_t) m_nu * m_nv;
         m_flags.assign(n, 0);
+        std::mutex lock;
+        double min_cos = 1.0;
         parallel_for(m_nu, [&](uint32_t kb, uint32_t ke) {
             const int dk[4] = { 1, -1, 0, 0 }, dl[4] = { 0, 0, 1, -1 };
+            double local_min_cos = 1.0;
             for (uint32_t k = kb; k < ke; ++k)
                 for (uint32_t l = 0; l < m_nv; ++l) {
                     size_t i = (size_t) k * m_nv + l;
+                    const float *ni = &m_nrm[3 * i];
+                    for (int q = 0; q < 3; q += 2) {  // (k + 1, l) and (k, l + 1)
+                        uint32_t j;
+                        if (!neighbour(k, l, dk[q], dl[q], j)) continue;
+                        const float *nj = &m_nrm[3 * (size_t) j];
+                        float c = ni[0] * nj[0] + ni[1] * nj[1] + ni[2] * nj[2];
+                        bool singular = (ni[0] == 0 && ni[1] == 0 && ni[2] == 0) ||
+                                        (nj[0] == 0 && nj[1] == 0 && nj[2] == 0);
+                        if (!singular) local_min_cos = std::min(local_min_cos, (double) c);
+                    }
                     uint8_t f = 0;
                     for (int a = 0; a < 3; ++a) {
                         float x = m_pos[3 * i + a];
@@ -370,7 +389,10 @@ private:
                     }
                     m_flags[i] = f;
                 }
+            std::lock_guard<std::mutex> guard(lock);
+            min_cos = std::min(min_cos, local_min_cos);
         });
+        m_normal_step = std::acos(std::max(-1.0, std::min(1.0, min_cos)));
 
         // Connected components of extremum samples, per flag bit
         for (int bit = 0; bit < 6; ++bit) {
@@ -647,7 +669,17 @@ private:
 
         SurfacePoint c = m_s.eval(pc.cu, pc.cv);
         pc.pc = c.p;
+        pc.fu = c.fu;
+        pc.fv = c.fv;
         linearization_inverse(c.fu, c.fv, pc.pinv);
+        // Second derivatives by central differences of the exact first ones
+        // (a model for seeding only: the iteration itself uses the formula)
+        double hu = 0.25 * (pc.u1 - pc.u0), hv = 0.25 * (pc.v1 - pc.v0);
+        SurfacePoint a = m_s.eval(pc.cu + hu, pc.cv), b = m_s.eval(pc.cu - hu, pc.cv);
+        SurfacePoint e = m_s.eval(pc.cu, pc.cv + hv), f = m_s.eval(pc.cu, pc.cv - hv);
+        pc.fuu = (a.fu - b.fu) * (0.5 / hu);
+        pc.fvv = (e.fv - f.fv) * (0.5 / hv);
+        pc.fuv = ((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5;
 
         double m = m_tree.margin;
         pc.aabb = Box{ lo + m_origin, hi + m_origin }.expanded(m);
@@ -662,6 +694,17 @@ private:
         }
         pc.h0 -= m;
         pc.h1 += m;
+        // The cone of normals around n0; a ray steeper than it crosses the
+        // piece at most once (the piece is a graph over the plane of n0)
+        double cos_min = 1.0;
+        for (uint32_t i : samples) {
+            const float *nn = &m_nrm[3 * (size_t) i];
+            if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) continue;
+            cos_min = std::min(cos_min, nn[0] * pc.n0.x + nn[1] * pc.n0.y + nn[2] * pc.n0.z);
+        }
+        // Between samples the normal turns by at most about one grid step more
+        double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_normal_step;
+        pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? std::sin(widest) : 1.0;
         return pc;
     }
 

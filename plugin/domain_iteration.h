@@ -19,6 +19,14 @@
 
 namespace vecsurf {
 
+#if defined(VECSURF_COUNTERS)
+struct Counters { uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fail_evals = 0, fails = 0; };
+inline Counters counters;
+#define VECSURF_COUNT(x) (++counters.x)
+#else
+#define VECSURF_COUNT(x) ((void) 0)
+#endif
+
 struct RayD {
     Vec3 o, d;
     double maxt;
@@ -27,14 +35,15 @@ struct RayD {
 struct Hit {
     double t = std::numeric_limits<double>::infinity();
     double u = 0, v = 0;
+    double u_unwrapped = 0, v_unwrapped = 0;  ///< as the iteration left them
     uint32_t domain = 0;
     bool valid() const { return t < std::numeric_limits<double>::infinity(); }
 };
 
 /// Ray against box; returns the parameter interval, empty if tmin > tmax.
-inline void clip_box(const RayD &r, const Box &b, double &tmin, double &tmax) {
+inline void clip_box(const RayD &r, const Vec3 &inv_d, const Box &b, double &tmin, double &tmax) {
     for (int a = 0; a < 3; ++a) {
-        double inv = 1.0 / r.d[a];
+        double inv = inv_d[a];
         double t0 = (b.lo[a] - r.o[a]) * inv, t1 = (b.hi[a] - r.o[a]) * inv;
         if (inv < 0) std::swap(t0, t1);
         // NaN (origin on a face of a zero direction component) keeps the interval
@@ -45,38 +54,63 @@ inline void clip_box(const RayD &r, const Box &b, double &tmin, double &tmax) {
 
 class DomainIteration {
 public:
-    static constexpr int MaxNewtonSteps = 16;
+    static constexpr int MaxNewtonSteps = 12;
 
     DomainIteration(const Surface &s, const Tree &tree) : m_s(s), m_tree(tree) { }
 
     /// The nearest root of o + t d = F(u, v) inside domain `index`, t in [0, maxt].
-    Hit intersect_domain(const RayD &ray, uint32_t index) const {
+    /// With `any_hit` (shadow rays) the first root found is returned.
+    Hit intersect_domain(const RayD &ray, uint32_t index, bool any_hit = false) const {
         Hit best;
+        VECSURF_COUNT(domains);
         const Domain &dom = m_tree.domains[index];
         double ta = 0, tb = ray.maxt;
         Box box = dom.box.expanded(m_tree.margin);
-        clip_box(ray, box, ta, tb);
+        Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
+        clip_box(ray, inv_d, box, ta, tb);
         if (!(ta <= tb)) return best;
 
         Frame f = frame(ray.d);
+        double len_d = norm(ray.d), separation = 1e-7 * m_tree.scale / len_d;
         for (uint32_t q = 0; q < dom.piece_count; ++q) {
             const Piece &pc = m_tree.pieces[m_tree.piece_index[dom.piece_begin + q]];
             double pa = ta, pb = std::min(tb, best.t);
-            clip_box(ray, pc.aabb, pa, pb);
+            clip_box(ray, inv_d, pc.aabb, pa, pb);
             if (!(pa <= pb) || !clip_slab(ray, pc, pa, pb)) continue;
+            VECSURF_COUNT(pieces);
 
+            Model model(ray, f, pc);
             Hit h;
-            if (!newton(ray, f, pc, seed(ray, pc, 0.5 * (pa + pb)), box, h)) {
+            if (!newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h)) {
                 Hit h2;
-                if (newton(ray, f, pc, seed(ray, pc, pa), box, h2)) h = h2;
-                else if (newton(ray, f, pc, seed(ray, pc, pb), box, h2)) h = h2;
-            } else if (h.t > pa + root_separation(ray)) {
-                Hit h2;  // a nearer root between the entry and the one found
-                if (newton(ray, f, pc, seed(ray, pc, pa), box, h2) && h2.t < h.t) h = h2;
+                if (newton(ray, f, pc, model.seed(ray, pc, pa), box, h2)) h = h2;
+                else if (newton(ray, f, pc, model.seed(ray, pc, pb), box, h2)) h = h2;
+            } else if (!any_hit && h.t > pa + separation &&
+                       std::abs(dot(ray.d, pc.n0)) <= pc.sin_spread * len_d) {
+                // The ray is within the piece's normal cone of tangency, so it may
+                // cross the piece again before the root found: look from the entry
+                // and from halfway to that root
+                // and from halfway to that root. Seeds are projected through the
+                // tangent plane at the root found: the model would send a seed
+                // between two close roots to either of them.
+                Hit h2;
+                double t1 = h.t;
+                SurfacePoint at = m_s.eval(h.u_unwrapped, h.v_unwrapped);
+                for (double ts : { pa, 0.5 * (pa + t1) })
+                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) &&
+                        h2.t < t1 - separation) {
+                        h = h2;
+                        break;
+                    }
             }
+#if defined(VECSURF_DEBUG)
+            std::printf("domain %u piece %u: [%g, %g] t=%g cos=%g sin_spread=%g\n", index, q, pa,
+                        pb, h.t, std::abs(dot(ray.d, pc.n0)) / len_d, pc.sin_spread);
+#endif
             if (h.t < best.t) {
                 best = h;
                 best.domain = index;
+                if (any_hit) break;
             }
         }
         return best;
@@ -116,21 +150,65 @@ private:
         return pa <= pb;
     }
 
-    /// Map the ray point at t to (u, v) through the piece's linearization.
-    static std::pair<double, double> seed(const RayD &r, const Piece &pc, double t) {
-        Vec3 q = r.o + r.d * t - pc.pc;
-        double u = pc.cu + pc.pinv[0][0] * q.x + pc.pinv[0][1] * q.y + pc.pinv[0][2] * q.z;
-        double v = pc.cv + pc.pinv[1][0] * q.x + pc.pinv[1][1] * q.y + pc.pinv[1][2] * q.z;
-        return { clamp(u, pc.u0, pc.u1), clamp(v, pc.v0, pc.v1) };
+    /// The piece's quadratic Taylor model in the ray's frame: the seeds are
+    /// found on it (cheap: no formula involved), then polished on the formula.
+    struct Model {
+        double a0[2], au[2], av[2], auu[2], auv[2], avv[2];
+
+        Model(const RayD &r, const Frame &f, const Piece &pc) {
+            Vec3 w = pc.pc - r.o;
+            const Vec3 *e[2] = { &f.e1, &f.e2 };
+            for (int k = 0; k < 2; ++k) {
+                a0[k] = dot(*e[k], w);
+                au[k] = dot(*e[k], pc.fu);
+                av[k] = dot(*e[k], pc.fv);
+                auu[k] = dot(*e[k], pc.fuu);
+                auv[k] = dot(*e[k], pc.fuv);
+                avv[k] = dot(*e[k], pc.fvv);
+            }
+        }
+
+        /// Map the ray point at t to (u, v) through the linearization, then
+        /// take three Newton steps on the model.
+        std::pair<double, double> seed(const RayD &r, const Piece &pc, double t) const {
+            Vec3 q = r.o + r.d * t - pc.pc;
+            double du = pc.pinv[0][0] * q.x + pc.pinv[0][1] * q.y + pc.pinv[0][2] * q.z;
+            double dv = pc.pinv[1][0] * q.x + pc.pinv[1][1] * q.y + pc.pinv[1][2] * q.z;
+            double hu = pc.u1 - pc.u0, hv = pc.v1 - pc.v0;
+            for (int it = 0; it < 3; ++it) {
+                double g[2], ju[2], jv[2];
+                for (int k = 0; k < 2; ++k) {
+                    g[k] = a0[k] + au[k] * du + av[k] * dv +
+                           0.5 * (auu[k] * du * du + avv[k] * dv * dv) + auv[k] * du * dv;
+                    ju[k] = au[k] + auu[k] * du + auv[k] * dv;
+                    jv[k] = av[k] + auv[k] * du + avv[k] * dv;
+                }
+                double det = ju[0] * jv[1] - jv[0] * ju[1];
+                if (!(std::abs(det) > 0)) break;
+                du = clamp(du - (jv[1] * g[0] - jv[0] * g[1]) / det, -hu, hu);
+                dv = clamp(dv - (-ju[1] * g[0] + ju[0] * g[1]) / det, -hv, hv);
+            }
+            return { clamp(pc.cu + du, pc.u0, pc.u1), clamp(pc.cv + dv, pc.v0, pc.v1) };
+        }
+    };
+
+    /// (u, v) of the point nearest to P on the tangent plane at a root.
+    static std::pair<double, double> project(const SurfacePoint &at, const Hit &h, const Vec3 &P,
+                                             const Piece &pc) {
+        double a = dot(at.fu, at.fu), b = dot(at.fu, at.fv), d = dot(at.fv, at.fv);
+        double det = a * d - b * b;
+        if (!(std::abs(det) > 0)) return { h.u_unwrapped, h.v_unwrapped };
+        Vec3 q = P - at.p;
+        double x = dot(at.fu, q), y = dot(at.fv, q);
+        double du = (d * x - b * y) / det, dv = (a * y - b * x) / det;
+        return { clamp(h.u_unwrapped + du, pc.u0, pc.u1), clamp(h.v_unwrapped + dv, pc.v0, pc.v1) };
     }
 
     static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-    /// Two roots closer than this along the ray are one root.
-    double root_separation(const RayD &r) const { return 1e-7 * m_tree.scale / norm(r.d); }
-
     bool newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
                 const Box &box, Hit &out) const {
+        VECSURF_COUNT(newton);
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
         double su = 0.5 * (pc.u1 - pc.u0), sv = 0.5 * (pc.v1 - pc.v0);
@@ -138,15 +216,24 @@ private:
         if (!m_s.wrap_u) { ulo = std::max(ulo, m_s.u_min); uhi = std::min(uhi, m_s.u_max); }
         if (!m_s.wrap_v) { vlo = std::max(vlo, m_s.v_min); vhi = std::min(vhi, m_s.v_max); }
 
-        const double tol = 1e-10 * m_tree.scale;
+        const double quadratic = 1e-5 * m_tree.scale;
         SurfacePoint sp;
-        double g1 = 0, g2 = 0;
+        double ue = u, ve = v;      // where sp was evaluated
+        double g = 0, g_best = std::numeric_limits<double>::infinity();
+        int worse = 0;
         bool converged = false;
         for (int it = 0; it < MaxNewtonSteps; ++it) {
+            VECSURF_COUNT(evals);
             sp = m_s.eval(u, v);
+            ue = u;
+            ve = v;
             Vec3 w = sp.p - r.o;
-            g1 = dot(f.e1, w);
-            g2 = dot(f.e2, w);
+            double g1 = dot(f.e1, w), g2 = dot(f.e2, w);
+            g = std::sqrt(g1 * g1 + g2 * g2);
+            // A miss: the residual stops falling (Newton converges monotonically
+            // near a root; away from one it wanders)
+            if (g < g_best) { g_best = g; worse = 0; }
+            else if (++worse >= 2) break;
             double j11 = dot(f.e1, sp.fu), j12 = dot(f.e1, sp.fv),
                    j21 = dot(f.e2, sp.fu), j22 = dot(f.e2, sp.fv);
             double det = j11 * j22 - j12 * j21;
@@ -154,7 +241,12 @@ private:
             double du = -(j22 * g1 - j12 * g2) / det, dv = -(-j21 * g1 + j11 * g2) / det;
             double step = std::abs(du) * norm(sp.fu) + std::abs(dv) * norm(sp.fv);
             double nu = clamp(u + du, ulo, uhi), nv = clamp(v + dv, vlo, vhi);
-            if (std::hypot(g1, g2) <= tol && step <= tol) {
+            if (step <= quadratic && nu == u + du && nv == v + dv) {
+                // In Newton's quadratic regime the error after this step is
+                // about step^2 / scale: take it, and F by its linearization
+                ue = nu;
+                ve = nv;
+                sp.p = sp.p + sp.fu * du + sp.fv * dv;
                 converged = true;
                 break;
             }
@@ -163,17 +255,20 @@ private:
             v = nv;
             if (!std::isfinite(u) || !std::isfinite(v)) return false;
         }
-        if (!converged) {
-            // Accept the last iterate if it lies on the ray to float precision
-            sp = m_s.eval(u, v);
-            Vec3 w = sp.p - r.o;
-            g1 = dot(f.e1, w);
-            g2 = dot(f.e2, w);
-            if (!(std::hypot(g1, g2) <= 1e-7 * m_tree.scale)) return false;
+        // Not converged: accept the last evaluated point only if it lies on the
+        // ray to float precision (a root found while the step stayed large)
+        if (!converged && !(g <= 1e-7 * m_tree.scale)) {
+            VECSURF_COUNT(fails);
+            return false;
         }
+        u = ue;
+        v = ve;
         double t = dot(sp.p - r.o, r.d) / dot(r.d, r.d);
         if (!(t >= 0 && t <= r.maxt) || !box.contains(sp.p)) return false;
+        VECSURF_COUNT(hits);
         out.t = t;
+        out.u_unwrapped = u;
+        out.v_unwrapped = v;
         out.u = m_s.wrap_u_value(u);
         out.v = m_s.wrap_v_value(v);
         return true;
@@ -182,7 +277,8 @@ private:
     void walk(const RayD &ray, uint32_t node, Hit &best) const {
         const Node &nd = m_tree.nodes[node];
         double ta = 0, tb = std::min(ray.maxt, best.t);
-        clip_box(ray, nd.box.expanded(m_tree.margin), ta, tb);
+        Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
+        clip_box(ray, inv_d, nd.box.expanded(m_tree.margin), ta, tb);
         if (!(ta <= tb)) return;
         if (nd.first_child < 0) {
             if (nd.domain >= 0) {

@@ -53,8 +53,12 @@ struct Surface {
         return x;
     }
 
-    double wrap_u_value(double u) const { return wrap_u ? wrap(u, u_min, u_max) : u; }
-    double wrap_v_value(double v) const { return wrap_v ? wrap(v, v_min, v_max) : v; }
+    double wrap_u_value(double u) const {
+        return wrap_u && (u < u_min || u >= u_max) ? wrap(u, u_min, u_max) : u;
+    }
+    double wrap_v_value(double v) const {
+        return wrap_v && (v < v_min || v >= v_max) ? wrap(v, v_min, v_max) : v;
+    }
 
     /// Object-space F, F_u, F_v (registers supplied by the caller).
     void eval_object(double u, double v, ScalarJet *regs, ScalarJet out[3]) const {

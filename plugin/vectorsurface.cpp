@@ -253,6 +253,7 @@ public:
             }
         }
         m_surface.program = parser.program();
+        vecsurf::Parser::pair_sincos(m_surface.program);
     }
 
     void read_tree_parameters(const Properties &props) {
@@ -422,7 +423,7 @@ public:
     std::tuple<dr::mask_t<FloatP>, FloatP, Point<FloatP, 2>, dr::uint32_array_t<FloatP>,
                dr::uint32_array_t<FloatP>>
     ray_intersect_preliminary_impl(const Ray3fP &ray, ScalarIndex prim_index,
-                                   dr::mask_t<FloatP> active) const {
+                                   dr::mask_t<FloatP> active, bool any_hit = false) const {
         using MaskP = dr::mask_t<FloatP>;
         using UInt32P = dr::uint32_array_t<FloatP>;
         using Point2fP = Point<FloatP, 2>;
@@ -438,7 +439,7 @@ public:
             for (size_t i = 0; i < dr::size_v<FloatP>; ++i) {
                 if (!active.entry(i)) continue;
                 vecsurf::RayD r = to_double(ray, i);
-                vecsurf::Hit h = m_iteration->intersect_domain(r, (uint32_t) prim_index);
+                vecsurf::Hit h = m_iteration->intersect_domain(r, (uint32_t) prim_index, any_hit);
                 if (!h.valid()) continue;
                 t.entry(i) = (dr::scalar_t<FloatP>) h.t;
                 uv.x().entry(i) = (dr::scalar_t<FloatP>) h.u;
@@ -449,7 +450,7 @@ public:
         } else {
             if (!active)
                 return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
-            vecsurf::Hit h = m_iteration->intersect_domain(to_double(ray), (uint32_t) prim_index);
+            vecsurf::Hit h = m_iteration->intersect_domain(to_double(ray), (uint32_t) prim_index, any_hit);
             if (!h.valid())
                 return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
             return { true, (FloatP) h.t, Point2fP((FloatP) h.u, (FloatP) h.v),
@@ -460,7 +461,7 @@ public:
     template <typename FloatP, typename Ray3fP>
     dr::mask_t<FloatP> ray_test_impl(const Ray3fP &ray, ScalarIndex prim_index,
                                      dr::mask_t<FloatP> active) const {
-        return std::get<0>(ray_intersect_preliminary_impl<FloatP>(ray, prim_index, active));
+        return std::get<0>(ray_intersect_preliminary_impl<FloatP>(ray, prim_index, active, true));
     }
 
     MI_SHAPE_DEFINE_RAY_INTERSECT_METHODS()
