@@ -59,6 +59,9 @@ struct TreeParameters {
     SplitCriterion split = SplitCriterion::ExtremaNormals;
     double max_normal_angle = 0.25;       ///< cone half-angle (rad) for ExtremaNormals
     uint64_t max_samples = 1ull << 24;
+    /// When min_distance was not given: raise it until the samples fit this
+    /// budget (0: no budget). Hits do not depend on it, only the tree's detail.
+    uint64_t default_sample_budget = 0;
     int threads = 0;                      ///< 0: all hardware threads
 };
 
@@ -101,7 +104,7 @@ struct Domain {
 
 struct TreeStats {
     uint64_t samples = 0, samples_u = 0, samples_v = 0;
-    double dp = 0, du = 0, dv = 0, denominator = 0;
+    double dp = 0, du = 0, dv = 0, denominator = 0, min_distance = 0;
     int depth = 0;
     uint64_t nodes = 0, leaves = 0, surface_leaves = 0, neighbor_leaves = 0,
              max_depth_leaves = 0, pieces = 0;
@@ -215,14 +218,23 @@ private:
                             "everywhere): it is a single point, check x, y and z");
         dmax *= 1.1;
 
-        double dp = m_p.min_distance * m_p.gamma / dmax;
-        double nu = std::ceil((m_s.u_max - m_s.u_min) / dp),
-               nv = std::ceil((m_s.v_max - m_s.v_min) / dp);
-        if (!m_s.wrap_u) nu += 1;
-        if (!m_s.wrap_v) nv += 1;
-        nu = std::max(nu, 3.0);
-        nv = std::max(nv, 3.0);
-        double count = nu * nv;
+        double dp, nu, nv, count;
+        auto grid = [&] {
+            dp = m_p.min_distance * m_p.gamma / dmax;
+            nu = std::ceil((m_s.u_max - m_s.u_min) / dp);
+            nv = std::ceil((m_s.v_max - m_s.v_min) / dp);
+            if (!m_s.wrap_u) nu += 1;
+            if (!m_s.wrap_v) nv += 1;
+            nu = std::max(nu, 3.0);
+            nv = std::max(nv, 3.0);
+            count = nu * nv;
+        };
+        grid();
+        if (m_p.default_sample_budget > 0)
+            for (int i = 0; i < 8 && count > (double) m_p.default_sample_budget; ++i) {
+                m_p.min_distance *= std::sqrt(count / (double) m_p.default_sample_budget) * 1.001;
+                grid();
+            }
         if (count > (double) m_p.max_samples) {
             std::ostringstream oss;
             oss << "the sampling step dp = " << dp << " from (8) needs "
@@ -242,6 +254,7 @@ private:
         st.du = m_du;
         st.dv = m_dv;
         st.denominator = dmax;
+        st.min_distance = m_p.min_distance;
         st.samples_u = m_nu;
         st.samples_v = m_nv;
         st.samples = (uint64_t) m_nu * m_nv;
@@ -437,18 +450,17 @@ private:
 
     /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test).
     bool wants_split(const uint32_t *idx, size_t count) const {
-        for (int a = 0; a < 3; ++a) {
-            bool seen = false;
-            uint32_t first = 0;
-            for (size_t s = 0; s < count; ++s) {
-                uint8_t f = (uint8_t) ((m_flags[idx[s]] >> (2 * a)) & 3u);
-                if (!f) continue;
-                for (int t = 0; t < 2; ++t) {
-                    if (!(f & (1u << t))) continue;
-                    uint32_t lab = extremum_label(2 * a + t, idx[s]);
-                    if (!seen) { seen = true; first = lab; }
-                    else if (lab != first) return true;  // N_a > 1, so p_a = 1
-                }
+        bool seen[3] = { false, false, false };
+        uint32_t first[3] = { 0, 0, 0 };
+        for (size_t s = 0; s < count; ++s) {
+            uint8_t flags = m_flags[idx[s]];
+            if (!flags) continue;  // most samples are no extremum
+            for (int bit = 0; bit < 6; ++bit) {
+                if (!(flags & (1u << bit))) continue;
+                int a = bit >> 1;
+                uint32_t lab = extremum_label(bit, idx[s]);
+                if (!seen[a]) { seen[a] = true; first[a] = lab; }
+                else if (lab != first[a]) return true;  // N_a > 1, so p_a = 1
             }
         }
         if (m_p.split == SplitCriterion::ExtremaNormals) {
@@ -617,24 +629,26 @@ private:
     }
 
     /// Smallest interval (in grid steps) covering indices on a ring of size n.
-    static void ring_extent(std::vector<uint32_t> &vals, uint32_t n, bool wraps,
+    static void ring_extent(const std::vector<uint32_t> &vals, uint32_t n, bool wraps,
                             int64_t &lo, int64_t &hi) {
-        std::sort(vals.begin(), vals.end());
-        vals.erase(std::unique(vals.begin(), vals.end()), vals.end());
-        lo = vals.front();
-        hi = vals.back();
-        if (!wraps || vals.size() < 2) return;
-        // The largest gap between consecutive values is left out of the interval
-        int64_t best_gap = (int64_t) vals.front() + n - vals.back();
-        size_t best = vals.size() - 1;
-        for (size_t i = 0; i + 1 < vals.size(); ++i) {
-            int64_t gap = (int64_t) vals[i + 1] - vals[i];
-            if (gap > best_gap) { best_gap = gap; best = i; }
+        lo = *std::min_element(vals.begin(), vals.end());
+        hi = *std::max_element(vals.begin(), vals.end());
+        if (!wraps || lo == hi) return;
+        // Leave out the largest gap between occupied indices around the ring
+        std::vector<uint8_t> used(n, 0);
+        for (uint32_t x : vals) used[x] = 1;
+        int64_t best_gap = lo + (int64_t) n - hi, prev = lo, best_lo = lo, best_hi = hi;
+        for (int64_t x = lo + 1; x <= hi; ++x) {
+            if (!used[x]) continue;
+            if (x - prev > best_gap) {
+                best_gap = x - prev;
+                best_lo = x;
+                best_hi = prev + n;
+            }
+            prev = x;
         }
-        if (best != vals.size() - 1) {
-            lo = vals[best + 1];
-            hi = (int64_t) vals[best] + n;
-        }
+        lo = best_lo;
+        hi = best_hi;
     }
 
     Piece make_piece(const std::vector<uint32_t> &samples) const {

@@ -81,11 +81,10 @@ public:
 
             Model model(ray, f, pc);
             Hit h;
-            if (!newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h)) {
-                Hit h2;
-                if (newton(ray, f, pc, model.seed(ray, pc, pa), box, h2)) h = h2;
-                else if (newton(ray, f, pc, model.seed(ray, pc, pb), box, h2)) h = h2;
-            } else if (!any_hit && h.t > pa + separation &&
+            bool found = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h) ||
+                         newton(ray, f, pc, model.seed(ray, pc, pa), box, h) ||
+                         newton(ray, f, pc, model.seed(ray, pc, pb), box, h);
+            if (found && !any_hit && h.t > pa + separation &&
                        std::abs(dot(ray.d, pc.n0)) <= pc.sin_spread * len_d) {
                 // The ray is within the piece's normal cone of tangency, so it may
                 // cross the piece again before the root found: look from the entry
@@ -97,6 +96,9 @@ public:
                 double t1 = h.t;
                 SurfacePoint at = m_s.eval(h.u_unwrapped, h.v_unwrapped);
                 for (double ts : { pa, 0.5 * (pa + t1) })
+#if defined(VECSURF_DEBUG)
+                    if (auto sd = project(at, h, ray.o + ray.d * ts, pc); std::printf("retry ts=%g seed %g %g\n", ts, sd.first, sd.second))
+#endif
                     if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) &&
                         h2.t < t1 - separation) {
                         h = h2;
@@ -250,6 +252,9 @@ private:
                 converged = true;
                 break;
             }
+#if defined(VECSURF_DEBUG)
+            std::printf("   newton %d: u=%g v=%g g=%g step=%g\n", it, u, v, g, step);
+#endif
             if (nu == u && nv == v) break;  // pinned at the border, no progress
             u = nu;
             v = nv;

@@ -56,7 +56,8 @@ iteration solves o + t d = F(u, v).
    - L_min, the smallest distance from which the surface will be viewed, in world
      units. Sets the sampling step dp = L_min gamma / max(|F_u| + |F_v|).
      Hits are exact whatever its value: it only sets how finely the domains are
-     classified. (Default: the diagonal of the surface's bounding box)
+     classified. (Default: the diagonal of the surface's bounding box, raised
+     where needed so that the sampling takes at most 2^21 = 2 097 152 samples)
 
  * - max_depth
    - |int|
@@ -149,6 +150,9 @@ public:
 
     using typename Base::ScalarSize;
     using typename Base::ScalarIndex;
+
+    /// Samples the default min_distance may use (see the parameter table).
+    static constexpr uint64_t DefaultSampleBudget = 1ull << 21;
 
     VectorSurface(const Properties &props) : Base(props) {
         if constexpr (dr::is_cuda_v<Float>)
@@ -295,13 +299,15 @@ public:
         vecsurf::TreeParameters params = m_params;
         try {
             vecsurf::TreeBuilder::detect_wrap(m_surface);
-            if (!m_explicit_min_distance)
+            if (!m_explicit_min_distance) {
                 params.min_distance = bbox_diagonal_estimate();
+                params.default_sample_budget = DefaultSampleBudget;
+            }
             m_tree = vecsurf::TreeBuilder(m_surface, params).build();
         } catch (const vecsurf::TreeError &e) {
             Throw("vectorsurface: %s", e.what());
         }
-        m_min_distance_used = params.min_distance;
+        m_min_distance_used = m_tree.stats.min_distance;
         m_iteration = std::make_unique<vecsurf::DomainIteration>(m_surface, m_tree);
         m_surface_area = integrate_area();
         m_has_singular = find_singular();
@@ -547,7 +553,7 @@ public:
             << (m_surface.wrap_v ? " (wraps)" : "") << "," << std::endl
             << "  gamma = " << m_params.gamma << "," << std::endl
             << "  min_distance = " << m_min_distance_used
-            << (m_explicit_min_distance ? "" : " (default: bounding box diagonal)") << ","
+            << (m_explicit_min_distance ? "" : " (default)") << ","
             << std::endl
             << "  split = " << (m_params.split == vecsurf::SplitCriterion::Extrema
                                     ? "extrema" : "extrema+normals") << "," << std::endl

@@ -50,8 +50,8 @@ def test_stats_present_and_consistent(variant_scalar):
 
 
 def test_smaller_gamma_more_samples_and_leaves(variant_scalar):
-    coarse = stats(mi.load_dict(dict(TORUS, gamma=2.0**-6)))
-    fine = stats(mi.load_dict(dict(TORUS, gamma=2.0**-9)))
+    coarse = stats(mi.load_dict(dict(TORUS, gamma=2.0**-6, min_distance=3.0)))
+    fine = stats(mi.load_dict(dict(TORUS, gamma=2.0**-9, min_distance=3.0)))
     # samples grow as 1/gamma^2: a factor 64 for 3 halvings (rounding aside)
     assert 50 < fine["samples"] / coarse["samples"] < 80
     assert fine["surface_leaves"] >= coarse["surface_leaves"]
@@ -94,9 +94,17 @@ def test_surface_area(variant_scalar):
     assert area == pytest.approx(16 * np.pi, rel=1e-6)
 
 
+def test_default_min_distance_keeps_to_the_sample_budget(variant_scalar):
+    s = stats(mi.load_dict(dict(TORUS)))
+    assert s["samples"] <= 2**21 * 1.01
+    # the default is the bounding box diagonal (3.88 for this torus) or larger
+    L = float(re.search(r"min_distance = ([0-9.e+-]+)", str(mi.load_dict(dict(TORUS)))).group(1))
+    assert L >= 3.88
+
+
 def test_sample_limit_error(variant_scalar):
     with pytest.raises(RuntimeError) as e:
-        mi.load_dict(dict(TORUS, gamma=2.0**-16))
+        mi.load_dict(dict(TORUS, gamma=2.0**-16, min_distance=4.0))
     msg = str(e.value)
     assert "samples" in msg and "gamma" in msg and "min_distance" in msg
 
