@@ -123,6 +123,26 @@ struct Tree {
     double scale = 1;                 ///< size of the root domain
     TreeStats stats;
 
+    /// Bounds of what domain `d` can report: its box (with the margin)
+    /// intersected with the bounds of its pieces.
+    Box primitive_bounds(size_t d) const {
+        const Domain &dom = domains[d];
+        Box b = dom.box.expanded(margin), u{ Vec3(1e300, 1e300, 1e300), Vec3(-1e300, -1e300, -1e300) };
+        for (uint32_t q = 0; q < dom.piece_count; ++q) {
+            const Box &a = pieces[piece_index[dom.piece_begin + q]].aabb;
+            for (int k = 0; k < 3; ++k) {
+                u.lo[k] = std::min(u.lo[k], a.lo[k]);
+                u.hi[k] = std::max(u.hi[k], a.hi[k]);
+            }
+        }
+        for (int k = 0; k < 3; ++k) {
+            b.lo[k] = std::max(b.lo[k], u.lo[k]);
+            b.hi[k] = std::min(b.hi[k], u.hi[k]);
+            if (b.lo[k] > b.hi[k]) b.lo[k] = b.hi[k];  // empty: a point, never hit
+        }
+        return b;
+    }
+
     uint64_t memory_bytes() const {
         return nodes.size() * sizeof(Node) + domains.size() * sizeof(Domain) +
                pieces.size() * sizeof(Piece) + piece_index.size() * sizeof(uint32_t);

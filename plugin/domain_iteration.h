@@ -20,7 +20,7 @@
 namespace vecsurf {
 
 #if defined(VECSURF_COUNTERS)
-struct Counters { uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fail_evals = 0, fails = 0; };
+struct Counters { uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fail_evals = 0, fails = 0, packets = 0, lanes = 0, beyond = 0, outside = 0; };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++counters.x)
 #else
@@ -70,7 +70,8 @@ public:
         clip_box(ray, inv_d, box, ta, tb);
         if (!(ta <= tb)) return best;
 
-        Frame f = frame(ray.d);
+        Frame f;
+        bool have_frame = false;  // built for the first piece the ray reaches
         double len_d = norm(ray.d), separation = 1e-7 * m_tree.scale / len_d;
         for (uint32_t q = 0; q < dom.piece_count; ++q) {
             const Piece &pc = m_tree.pieces[m_tree.piece_index[dom.piece_begin + q]];
@@ -79,13 +80,25 @@ public:
             if (!(pa <= pb) || !clip_slab(ray, pc, pa, pb)) continue;
             VECSURF_COUNT(pieces);
 
+            if (!have_frame) {
+                f = frame(ray.d);
+                have_frame = true;
+            }
             Model model(ray, f, pc);
             Hit h;
-            bool found = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h) ||
-                         newton(ray, f, pc, model.seed(ray, pc, pa), box, h) ||
-                         newton(ray, f, pc, model.seed(ray, pc, pb), box, h);
-            if (found && !any_hit && h.t > pa + separation &&
-                       std::abs(dot(ray.d, pc.n0)) <= pc.sin_spread * len_d) {
+            /* A ray steeper than the piece's normal cone crosses it at most once
+               (the piece is a graph over the plane of n0): a root found outside
+               the ray's range or the domain settles the piece. Only rays within
+               the cone of tangency need more seeds. */
+            bool single = std::abs(dot(ray.d, pc.n0)) > pc.sin_spread * len_d;
+            Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h);
+            if (st == Status::Diverged || (st == Status::Elsewhere && !single)) {
+                st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h);
+                if (st == Status::Diverged || (st == Status::Elsewhere && !single))
+                    st = newton(ray, f, pc, model.seed(ray, pc, pb), box, h);
+            }
+            bool found = st == Status::Hit;
+            if (found && !any_hit && h.t > pa + separation && !single) {
                 // The ray is within the piece's normal cone of tangency, so it may
                 // cross the piece again before the root found: look from the entry
                 // and from halfway to that root
@@ -99,7 +112,7 @@ public:
 #if defined(VECSURF_DEBUG)
                     if (auto sd = project(at, h, ray.o + ray.d * ts, pc); std::printf("retry ts=%g seed %g %g\n", ts, sd.first, sd.second))
 #endif
-                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) &&
+                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) == Status::Hit &&
                         h2.t < t1 - separation) {
                         h = h2;
                         break;
@@ -129,6 +142,7 @@ private:
     struct Frame {
         Vec3 e1, e2;
     };
+    friend struct Model;
 
     static Frame frame(const Vec3 &d) {
         // Two unit vectors perpendicular to d (Frisvad/Duff et al. basis)
@@ -208,8 +222,13 @@ private:
 
     static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-    bool newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
-                const Box &box, Hit &out) const {
+    /// The outcome of one Newton run.
+    enum class Status { Hit, Elsewhere, Diverged };
+
+    /// Newton from one seed. Hit: a root in the domain and in [0, maxt];
+    /// Elsewhere: a root, but outside them; Diverged: no root from this seed.
+    Status newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
+                  const Box &box, Hit &out) const {
         VECSURF_COUNT(newton);
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
@@ -258,25 +277,26 @@ private:
             if (nu == u && nv == v) break;  // pinned at the border, no progress
             u = nu;
             v = nv;
-            if (!std::isfinite(u) || !std::isfinite(v)) return false;
+            if (!std::isfinite(u) || !std::isfinite(v)) return Status::Diverged;
         }
         // Not converged: accept the last evaluated point only if it lies on the
         // ray to float precision (a root found while the step stayed large)
         if (!converged && !(g <= 1e-7 * m_tree.scale)) {
             VECSURF_COUNT(fails);
-            return false;
+            return Status::Diverged;
         }
         u = ue;
         v = ve;
         double t = dot(sp.p - r.o, r.d) / dot(r.d, r.d);
-        if (!(t >= 0 && t <= r.maxt) || !box.contains(sp.p)) return false;
+        if (!(t >= 0 && t <= r.maxt)) { VECSURF_COUNT(beyond); return Status::Elsewhere; }
+        if (!box.contains(sp.p)) { VECSURF_COUNT(outside); return Status::Elsewhere; }
         VECSURF_COUNT(hits);
         out.t = t;
         out.u_unwrapped = u;
         out.v_unwrapped = v;
         out.u = m_s.wrap_u_value(u);
         out.v = m_s.wrap_v_value(v);
-        return true;
+        return Status::Hit;
     }
 
     void walk(const RayD &ray, uint32_t node, Hit &best) const {

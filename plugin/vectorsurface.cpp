@@ -408,8 +408,10 @@ public:
 
     ScalarBoundingBox3f bbox() const override { return to_bbox(m_tree.nodes[0].box); }
 
+    /// The domain's box, shrunk to the bounds of the pieces it holds: a root
+    /// is accepted only inside both, so Embree may cull the rest.
     ScalarBoundingBox3f bbox(ScalarIndex index) const override {
-        return to_bbox(m_tree.domains[index].box.expanded(m_tree.margin));
+        return to_bbox(m_tree.primitive_bounds(index));
     }
 
     ScalarSize primitive_count() const override { return (ScalarSize) m_tree.domains.size(); }
@@ -442,8 +444,14 @@ public:
             FloatP t = dr::Infinity<FloatP>;
             Point2fP uv = dr::zeros<Point2fP>();
             MaskP hit = false;
+#if defined(VECSURF_COUNTERS)
+            ++vecsurf::counters.packets;
+#endif
             for (size_t i = 0; i < dr::size_v<FloatP>; ++i) {
                 if (!active.entry(i)) continue;
+#if defined(VECSURF_COUNTERS)
+                ++vecsurf::counters.lanes;
+#endif
                 vecsurf::RayD r = to_double(ray, i);
                 vecsurf::Hit h = m_iteration->intersect_domain(r, (uint32_t) prim_index, any_hit);
                 if (!h.valid()) continue;
@@ -576,6 +584,14 @@ public:
             << ", neighbours " << s.stage_seconds[5] << ")," << std::endl
             << "  tree_memory = " << s.memory_bytes << " bytes," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
+#if defined(VECSURF_COUNTERS)
+            << "  counters = packets " << vecsurf::counters.packets << " lanes "
+            << vecsurf::counters.lanes << " domains " << vecsurf::counters.domains
+            << " pieces " << vecsurf::counters.pieces << " newton " << vecsurf::counters.newton
+            << " evals " << vecsurf::counters.evals << " hits " << vecsurf::counters.hits
+            << " fails " << vecsurf::counters.fails << " beyond " << vecsurf::counters.beyond
+            << " outside " << vecsurf::counters.outside << "," << std::endl
+#endif
             << "  to_world = " << string::indent(m_to_world, 13) << "," << std::endl
             << "  " << string::indent(get_children_string()) << std::endl
             << "]";
