@@ -45,6 +45,19 @@ struct Box {
     }
 };
 
+/// A box in single precision, rounded outwards.
+struct Boxf {
+    float lo[3], hi[3];
+    Boxf() = default;
+    explicit Boxf(const Box &b) {
+        for (int a = 0; a < 3; ++a) {
+            lo[a] = round_down(b.lo[a]);
+            hi[a] = round_up(b.hi[a]);
+        }
+    }
+    operator Box() const { return { Vec3(lo[0], lo[1], lo[2]), Vec3(hi[0], hi[1], hi[2]) }; }
+};
+
 /// When a domain is split into its 8 children.
 enum class SplitCriterion : uint8_t {
     Extrema,        ///< the paper: p_x OR p_y OR p_z
@@ -65,9 +78,9 @@ struct TreeParameters {
     int threads = 0;                      ///< 0: all hardware threads
 };
 
-/// A node of the octree: a domain D_i (1), its children L_ch by index.
+/// A node of the octree: a domain D_i (1), its children L_ch by index. The
+/// box is implied: the root's, halved along the path (see child_box).
 struct Node {
-    Box box;
     int32_t first_child = -1;  ///< 8 consecutive children, or -1 for a leaf
     int32_t domain = -1;       ///< index into Tree::domains for leaves holding the surface
     int32_t depth = 0;
@@ -79,14 +92,25 @@ struct Node {
 struct Piece {
     double u0, u1, v0, v1;      ///< parameter rectangle of the piece
     double cu, cv;              ///< its centre, the first seed
-    Vec3 pc;                    ///< F(cu, cv)
-    double pinv[2][3];          ///< least-squares inverse of [F_u F_v] at the centre
-    Vec3 fu, fv, fuu, fuv, fvv; ///< Taylor model of F at the centre, for the seeds
-    Vec3 n0;                    ///< mean unit normal (zero if undefined)
-    double sin_spread;          ///< sine of the widest angle between a normal and n0
-    double h0, h1;              ///< n0 . F over the piece, padded
-    Box aabb;                   ///< bounds of the piece, padded
+    Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre
+    Vec3f fuu, fuv, fvv;        ///< with these, a Taylor model of F for the seeds
+    Vec3f n0;                   ///< mean unit normal (zero if undefined)
+    float sin_spread;           ///< sine of the widest angle between a normal and n0
+    float h0, h1;               ///< n0 . F over the piece, padded
+    Boxf aabb;                  ///< bounds of the piece, padded
 };
+
+/// Child c (bit a set: upper half along axis a) of a box split through its centre.
+inline Box child_box(const Box &b, int c) {
+    Vec3 m = b.center();
+    Box r;
+    for (int a = 0; a < 3; ++a) {
+        bool upper = (c >> a) & 1;
+        r.lo[a] = upper ? m[a] : b.lo[a];
+        r.hi[a] = upper ? b.hi[a] : m[a];
+    }
+    return r;
+}
 
 enum DomainFlags : uint8_t {
     HoldsSamples = 1,   ///< samples of (10) fell into it
@@ -115,6 +139,7 @@ struct TreeStats {
 };
 
 struct Tree {
+    Box root;                         ///< the root domain: the padded bounding box
     std::vector<Node> nodes;          ///< nodes[0] is the root
     std::vector<Domain> domains;      ///< surface leaves, the Embree primitives
     std::vector<Piece> pieces;
@@ -129,7 +154,7 @@ struct Tree {
         const Domain &dom = domains[d];
         Box b = dom.box.expanded(margin), u{ Vec3(1e300, 1e300, 1e300), Vec3(-1e300, -1e300, -1e300) };
         for (uint32_t q = 0; q < dom.piece_count; ++q) {
-            const Box &a = pieces[piece_index[dom.piece_begin + q]].aabb;
+            Box a = pieces[piece_index[dom.piece_begin + q]].aabb;
             for (int k = 0; k < 3; ++k) {
                 u.lo[k] = std::min(u.lo[k], a.lo[k]);
                 u.hi[k] = std::max(u.hi[k], a.hi[k]);
@@ -144,7 +169,7 @@ struct Tree {
     }
 
     uint64_t memory_bytes() const {
-        return nodes.size() * sizeof(Node) + domains.size() * sizeof(Domain) +
+        return sizeof(Tree) + nodes.size() * sizeof(Node) + domains.size() * sizeof(Domain) +
                pieces.size() * sizeof(Piece) + piece_index.size() * sizeof(uint32_t);
     }
 };
@@ -305,18 +330,23 @@ private:
         return std::max(1, n);
     }
 
+    /// body(begin, end) over [0, count) in chunks taken by the threads as they
+    /// become free (the work per item varies: leaves differ in size).
     void parallel_for(uint32_t count, const std::function<void(uint32_t, uint32_t)> &body) const {
         int n = std::min<int>(thread_count(), (int) std::max<uint32_t>(1, count / 16));
         if (n <= 1) {
             body(0, count);
             return;
         }
+        uint32_t chunk = std::max<uint32_t>(1, count / (uint32_t) (n * 32));
+        std::atomic<uint32_t> next{ 0 };
+        auto work = [&] {
+            for (uint32_t b; (b = next.fetch_add(chunk)) < count;)
+                body(b, std::min(count, b + chunk));
+        };
         std::vector<std::thread> workers;
-        for (int i = 0; i < n; ++i) {
-            uint32_t b = (uint32_t) ((uint64_t) count * i / n),
-                     e = (uint32_t) ((uint64_t) count * (i + 1) / n);
-            workers.emplace_back(body, b, e);
-        }
+        for (int i = 1; i < n; ++i) workers.emplace_back(work);
+        work();
         for (auto &w : workers) w.join();
     }
 
@@ -526,65 +556,95 @@ private:
         m_tmp.resize(n);
         m_sample_begin.clear();
 
-        m_tree.nodes.push_back(Node{ root, -1, -1, 0 });
-        struct Task { uint32_t node; size_t begin, end; };
-        std::vector<Task> stack{ { 0, 0, n } };
-        auto &st = m_tree.stats;
-        while (!stack.empty()) {
-            Task task = stack.back();
-            stack.pop_back();
-            Node node = m_tree.nodes[task.node];
-            size_t count = task.end - task.begin;
-            st.depth = std::max(st.depth, node.depth);
-            if (count == 0) {
-                ++st.leaves;
-                continue;
-            }
-            bool split = wants_split(m_idx.data() + task.begin, count);
-            if (!split || node.depth >= m_p.max_depth) {
-                ++st.leaves;
-                ++st.surface_leaves;
-                Domain d;
-                d.box = node.box;
-                d.node = task.node;
-                d.piece_begin = d.piece_count = 0;
-                d.flags = HoldsSamples | (split ? AtMaxDepth : 0);
-                if (split) ++st.max_depth_leaves;
-                m_tree.nodes[task.node].domain = (int32_t) m_tree.domains.size();
-                m_tree.domains.push_back(d);
-                m_sample_begin.push_back({ task.begin, task.end });
-                continue;
-            }
-            // Split into 8 equal children through the centre, stable in sample order
-            Vec3 c = node.box.center();
-            size_t bucket[9] = { 0 };
-            auto child_of = [&](uint32_t i) {
-                const float *p = &m_pos[3 * (size_t) i];
-                return (p[0] > c.x ? 1 : 0) | (p[1] > c.y ? 2 : 0) | (p[2] > c.z ? 4 : 0);
-            };
-            for (size_t s = task.begin; s < task.end; ++s) ++bucket[child_of(m_idx[s]) + 1];
-            for (int b = 0; b < 8; ++b) bucket[b + 1] += bucket[b];
-            size_t fill[8];
-            for (int b = 0; b < 8; ++b) fill[b] = task.begin + bucket[b];
-            for (size_t s = task.begin; s < task.end; ++s)
-                m_tmp[fill[child_of(m_idx[s])]++] = m_idx[s];
-            std::copy(m_tmp.begin() + task.begin, m_tmp.begin() + task.end,
-                      m_idx.begin() + task.begin);
+        m_tree.root = root;
+        m_tree.nodes.push_back(Node{ -1, -1, 0 });
+        m_node_box.assign(1, root);
 
-            int32_t first = (int32_t) m_tree.nodes.size();
-            m_tree.nodes[task.node].first_child = first;
-            for (int b = 0; b < 8; ++b) {
-                Box cb;
-                for (int a = 0; a < 3; ++a) {
-                    bool upper = (b >> a) & 1;
-                    cb.lo[a] = upper ? c[a] : node.box.lo[a];
-                    cb.hi[a] = upper ? node.box.hi[a] : c[a];
+        /* Level by level: the tasks of one level (criterion, partition of
+           their own range of samples) are independent and run in parallel;
+           the nodes and domains they make are then added in order. */
+        struct Task {
+            uint32_t node;
+            size_t begin, end;
+            bool split = false;
+            size_t bucket[9] = { 0 };
+        };
+        std::vector<Task> level(1);
+        level[0].node = 0;
+        level[0].begin = 0;
+        level[0].end = n;
+        auto &st = m_tree.stats;
+        while (!level.empty()) {
+            std::atomic<size_t> next{ 0 };
+            auto work = [&] {
+                for (size_t k; (k = next++) < level.size();) {
+                    Task &task = level[k];
+                    size_t count = task.end - task.begin;
+                    int depth = m_tree.nodes[task.node].depth;
+                    task.split = count > 0 && wants_split(m_idx.data() + task.begin, count);
+                    if (!task.split || depth >= m_p.max_depth) continue;
+                    partition(task.begin, task.end, m_node_box[task.node].center(), task.bucket);
                 }
-                m_tree.nodes.push_back(Node{ cb, -1, -1, node.depth + 1 });
-                stack.push_back({ (uint32_t) (first + b), task.begin + bucket[b],
-                                  task.begin + bucket[b + 1] });
+            };
+            std::vector<std::thread> pool;
+            int threads = level.size() > 1 ? thread_count() : 1;
+            for (int t = 1; t < threads; ++t) pool.emplace_back(work);
+            work();
+            for (auto &t : pool) t.join();
+
+            std::vector<Task> next_level;
+            for (const Task &task : level) {
+                const Node node = m_tree.nodes[task.node];
+                const Box node_box = m_node_box[task.node];
+                st.depth = std::max(st.depth, node.depth);
+                if (task.end == task.begin) {
+                    ++st.leaves;
+                    continue;
+                }
+                if (!task.split || node.depth >= m_p.max_depth) {
+                    ++st.leaves;
+                    ++st.surface_leaves;
+                    Domain d;
+                    d.box = node_box;
+                    d.node = task.node;
+                    d.piece_begin = d.piece_count = 0;
+                    d.flags = HoldsSamples | (task.split ? AtMaxDepth : 0);
+                    if (task.split) ++st.max_depth_leaves;
+                    m_tree.nodes[task.node].domain = (int32_t) m_tree.domains.size();
+                    m_tree.domains.push_back(d);
+                    m_sample_begin.push_back({ task.begin, task.end });
+                    continue;
+                }
+                int32_t first = (int32_t) m_tree.nodes.size();
+                m_tree.nodes[task.node].first_child = first;
+                for (int b = 0; b < 8; ++b) {
+                    m_tree.nodes.push_back(Node{ -1, -1, node.depth + 1 });
+                    m_node_box.push_back(child_box(node_box, b));
+                    Task child;
+                    child.node = (uint32_t) (first + b);
+                    child.begin = task.begin + task.bucket[b];
+                    child.end = task.begin + task.bucket[b + 1];
+                    next_level.push_back(child);
+                }
             }
+            level.swap(next_level);
         }
+    }
+
+    /// Sort samples [begin, end) into the 8 children of a box split at c,
+    /// stable in sample order; bucket[b] .. bucket[b + 1] is child b's range.
+    void partition(size_t begin, size_t end, const Vec3 &c, size_t bucket[9]) {
+        auto child_of = [&](uint32_t i) {
+            const float *p = &m_pos[3 * (size_t) i];
+            return (p[0] > c.x ? 1 : 0) | (p[1] > c.y ? 2 : 0) | (p[2] > c.z ? 4 : 0);
+        };
+        for (int b = 0; b < 9; ++b) bucket[b] = 0;
+        for (size_t s = begin; s < end; ++s) ++bucket[child_of(m_idx[s]) + 1];
+        for (int b = 0; b < 8; ++b) bucket[b + 1] += bucket[b];
+        size_t fill[8];
+        for (int b = 0; b < 8; ++b) fill[b] = begin + bucket[b];
+        for (size_t s = begin; s < end; ++s) m_tmp[fill[child_of(m_idx[s])]++] = m_idx[s];
+        std::copy(m_tmp.begin() + begin, m_tmp.begin() + end, m_idx.begin() + begin);
     }
 
     // ---------------------------------------------------------------
@@ -597,11 +657,13 @@ private:
         // (m_tmp is free after the octree: reuse it)
         std::vector<uint32_t> &local = m_tmp;
         std::vector<uint32_t> leaf_of((size_t) m_nu * m_nv);
-        for (uint32_t d = 0; d < D.size(); ++d)
-            for (size_t s = m_sample_begin[d].first; s < m_sample_begin[d].second; ++s) {
-                leaf_of[m_idx[s]] = d;
-                local[m_idx[s]] = (uint32_t) (s - m_sample_begin[d].first);
-            }
+        parallel_for((uint32_t) D.size(), [&](uint32_t db, uint32_t de) {
+            for (uint32_t d = db; d < de; ++d)
+                for (size_t s = m_sample_begin[d].first; s < m_sample_begin[d].second; ++s) {
+                    leaf_of[m_idx[s]] = d;
+                    local[m_idx[s]] = (uint32_t) (s - m_sample_begin[d].first);
+                }
+        });
         std::vector<std::vector<Piece>> per_domain(D.size());
         parallel_for((uint32_t) D.size(), [&](uint32_t db, uint32_t de) {
             std::vector<uint32_t> parent;
@@ -705,55 +767,40 @@ private:
         pc.pc = c.p;
         pc.fu = c.fu;
         pc.fv = c.fv;
-        linearization_inverse(c.fu, c.fv, pc.pinv);
         // Second derivatives by central differences of the exact first ones
         // (a model for seeding only: the iteration itself uses the formula)
         double hu = 0.25 * (pc.u1 - pc.u0), hv = 0.25 * (pc.v1 - pc.v0);
         SurfacePoint a = m_s.eval(pc.cu + hu, pc.cv), b = m_s.eval(pc.cu - hu, pc.cv);
         SurfacePoint e = m_s.eval(pc.cu, pc.cv + hv), f = m_s.eval(pc.cu, pc.cv - hv);
-        pc.fuu = (a.fu - b.fu) * (0.5 / hu);
-        pc.fvv = (e.fv - f.fv) * (0.5 / hv);
-        pc.fuv = ((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5;
+        pc.fuu = Vec3f((a.fu - b.fu) * (0.5 / hu));
+        pc.fvv = Vec3f((e.fv - f.fv) * (0.5 / hv));
+        pc.fuv = Vec3f(((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5);
 
         double m = m_tree.margin;
-        pc.aabb = Box{ lo + m_origin, hi + m_origin }.expanded(m);
+        pc.aabb = Boxf(Box{ lo + m_origin, hi + m_origin }.expanded(m));
         double len = norm(nsum);
-        pc.n0 = len > 0 ? nsum * (1.0 / len) : Vec3();
-        pc.h0 = 1e300;
-        pc.h1 = -1e300;
+        pc.n0 = Vec3f(len > 0 ? nsum * (1.0 / len) : Vec3());
+        Vec3 n0 = pc.n0;  // the stored (rounded) direction: the slab must hold for it
+        double h0 = 1e300, h1 = -1e300;
         for (uint32_t i : samples) {
-            double h = dot(pc.n0, sample_pos(i) + m_origin);
-            pc.h0 = std::min(pc.h0, h);
-            pc.h1 = std::max(pc.h1, h);
+            double h = dot(n0, sample_pos(i) + m_origin);
+            h0 = std::min(h0, h);
+            h1 = std::max(h1, h);
         }
-        pc.h0 -= m;
-        pc.h1 += m;
+        pc.h0 = round_down(h0 - m);
+        pc.h1 = round_up(h1 + m);
         // The cone of normals around n0; a ray steeper than it crosses the
         // piece at most once (the piece is a graph over the plane of n0)
         double cos_min = 1.0;
         for (uint32_t i : samples) {
             const float *nn = &m_nrm[3 * (size_t) i];
             if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) continue;
-            cos_min = std::min(cos_min, nn[0] * pc.n0.x + nn[1] * pc.n0.y + nn[2] * pc.n0.z);
+            cos_min = std::min(cos_min, nn[0] * n0.x + nn[1] * n0.y + nn[2] * n0.z);
         }
         // Between samples the normal turns by at most about one grid step more
         double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_normal_step;
-        pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? std::sin(widest) : 1.0;
+        pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? round_up(std::sin(widest)) : 1.f;
         return pc;
-    }
-
-    static void linearization_inverse(const Vec3 &fu, const Vec3 &fv, double out[2][3]) {
-        double a = dot(fu, fu), b = dot(fu, fv), d = dot(fv, fv);
-        double det = a * d - b * b;
-        if (!(std::abs(det) > 1e-300)) {
-            std::memset(out, 0, sizeof(double) * 6);
-            return;
-        }
-        double ia = d / det, ib = -b / det, id = a / det;
-        for (int k = 0; k < 3; ++k) {
-            out[0][k] = ia * fu[k] + ib * fv[k];
-            out[1][k] = ib * fu[k] + id * fv[k];
-        }
     }
 
     // ---------------------------------------------------------------
@@ -786,7 +833,7 @@ private:
                         if (nd.domain < 0) {
                             nd.domain = (int32_t) T.domains.size();
                             Domain nd_dom;
-                            nd_dom.box = nd.box;
+                            nd_dom.box = m_node_box[node];
                             nd_dom.node = node;
                             nd_dom.piece_begin = nd_dom.piece_count = 0;
                             nd_dom.flags = AddedByNeighbor;
@@ -814,7 +861,7 @@ private:
 
     void leaves_overlapping(const Box &q, uint32_t node, std::vector<uint32_t> &out) const {
         const Node &nd = m_tree.nodes[node];
-        if (!nd.box.overlaps(q)) return;
+        if (!m_node_box[node].overlaps(q)) return;
         if (nd.first_child < 0) {
             out.push_back(node);
             return;
@@ -829,7 +876,9 @@ private:
         std::vector<uint32_t>().swap(m_idx);
         std::vector<uint32_t>().swap(m_tmp);
         // Domain boxes and node boxes were built relative to the centre
-        for (auto &n : m_tree.nodes) { n.box.lo = n.box.lo + m_origin; n.box.hi = n.box.hi + m_origin; }
+        std::vector<Box>().swap(m_node_box);
+        m_tree.root.lo = m_tree.root.lo + m_origin;
+        m_tree.root.hi = m_tree.root.hi + m_origin;
         for (auto &d : m_tree.domains) { d.box.lo = d.box.lo + m_origin; d.box.hi = d.box.hi + m_origin; }
     }
 
@@ -843,6 +892,7 @@ private:
     std::vector<uint8_t> m_flags;     // extremum bits: (max x, min x, max y, ...)
     std::vector<uint32_t> m_extremum_samples[6], m_extremum_label[6];
     std::vector<uint32_t> m_idx, m_tmp;
+    std::vector<Box> m_node_box;      // during the build only
     std::vector<std::pair<size_t, size_t>> m_sample_begin;  // per original domain
 };
 

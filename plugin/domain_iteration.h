@@ -76,7 +76,7 @@ public:
         for (uint32_t q = 0; q < dom.piece_count; ++q) {
             const Piece &pc = m_tree.pieces[m_tree.piece_index[dom.piece_begin + q]];
             double pa = ta, pb = std::min(tb, best.t);
-            clip_box(ray, inv_d, pc.aabb, pa, pb);
+            clip_box(ray, inv_d, Box(pc.aabb), pa, pb);
             if (!(pa <= pb) || !clip_slab(ray, pc, pa, pb)) continue;
             VECSURF_COUNT(pieces);
 
@@ -90,7 +90,7 @@ public:
                (the piece is a graph over the plane of n0): a root found outside
                the ray's range or the domain settles the piece. Only rays within
                the cone of tangency need more seeds. */
-            bool single = std::abs(dot(ray.d, pc.n0)) > pc.sin_spread * len_d;
+            bool single = std::abs(dot(ray.d, pc.n0)) > (double) pc.sin_spread * len_d;
             Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h);
             if (st == Status::Diverged || (st == Status::Elsewhere && !single)) {
                 st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h);
@@ -134,7 +134,7 @@ public:
     /// The nearest hit over all domains (the paper's own descent of the tree).
     Hit intersect_tree(const RayD &ray) const {
         Hit best;
-        walk(ray, 0, best);
+        walk(ray, 0, m_tree.root, best);
         return best;
     }
 
@@ -157,7 +157,7 @@ private:
     /// The ray's interval inside the slab h0 <= n0 . x <= h1 of the piece.
     static bool clip_slab(const RayD &r, const Piece &pc, double &pa, double &pb) {
         if (pc.n0.x == 0 && pc.n0.y == 0 && pc.n0.z == 0) return true;
-        double ho = dot(pc.n0, r.o), hd = dot(pc.n0, r.d);
+        double ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0);
         if (hd == 0) return ho >= pc.h0 && ho <= pc.h1;
         double t0 = (pc.h0 - ho) / hd, t1 = (pc.h1 - ho) / hd;
         if (t0 > t1) std::swap(t0, t1);
@@ -170,8 +170,13 @@ private:
     /// found on it (cheap: no formula involved), then polished on the formula.
     struct Model {
         double a0[2], au[2], av[2], auu[2], auv[2], avv[2];
+        double gram_a, gram_b, gram_d, gram_det;  // [F_u F_v]^T [F_u F_v] at the centre
 
         Model(const RayD &r, const Frame &f, const Piece &pc) {
+            gram_a = dot(pc.fu, pc.fu);
+            gram_b = dot(pc.fu, pc.fv);
+            gram_d = dot(pc.fv, pc.fv);
+            gram_det = gram_a * gram_d - gram_b * gram_b;
             Vec3 w = pc.pc - r.o;
             const Vec3 *e[2] = { &f.e1, &f.e2 };
             for (int k = 0; k < 2; ++k) {
@@ -188,8 +193,11 @@ private:
         /// take three Newton steps on the model.
         std::pair<double, double> seed(const RayD &r, const Piece &pc, double t) const {
             Vec3 q = r.o + r.d * t - pc.pc;
-            double du = pc.pinv[0][0] * q.x + pc.pinv[0][1] * q.y + pc.pinv[0][2] * q.z;
-            double dv = pc.pinv[1][0] * q.x + pc.pinv[1][1] * q.y + pc.pinv[1][2] * q.z;
+            double x = dot(pc.fu, q), y = dot(pc.fv, q), du = 0, dv = 0;
+            if (std::abs(gram_det) > 0) {
+                du = (gram_d * x - gram_b * y) / gram_det;
+                dv = (gram_a * y - gram_b * x) / gram_det;
+            }
             double hu = pc.u1 - pc.u0, hv = pc.v1 - pc.v0;
             for (int it = 0; it < 3; ++it) {
                 double g[2], ju[2], jv[2];
@@ -299,11 +307,11 @@ private:
         return Status::Hit;
     }
 
-    void walk(const RayD &ray, uint32_t node, Hit &best) const {
+    void walk(const RayD &ray, uint32_t node, const Box &box, Hit &best) const {
         const Node &nd = m_tree.nodes[node];
         double ta = 0, tb = std::min(ray.maxt, best.t);
         Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
-        clip_box(ray, inv_d, nd.box.expanded(m_tree.margin), ta, tb);
+        clip_box(ray, inv_d, box.expanded(m_tree.margin), ta, tb);
         if (!(ta <= tb)) return;
         if (nd.first_child < 0) {
             if (nd.domain >= 0) {
@@ -314,7 +322,8 @@ private:
             }
             return;
         }
-        for (int c = 0; c < 8; ++c) walk(ray, (uint32_t) nd.first_child + c, best);
+        for (int c = 0; c < 8; ++c)
+            walk(ray, (uint32_t) nd.first_child + c, child_box(box, c), best);
     }
 
     const Surface &m_s;

@@ -11,6 +11,7 @@
 
 #include "expression.h"
 
+#include <limits>
 #include <vector>
 
 namespace vecsurf {
@@ -26,6 +27,24 @@ struct Vec3 {
     Vec3 operator*(double s) const { return { x * s, y * s, z * s }; }
 };
 inline double dot(const Vec3 &a, const Vec3 &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+
+/// Single-precision storage for what the tree keeps per piece (bounds are
+/// rounded outwards when stored, so they stay conservative).
+struct Vec3f {
+    float x = 0, y = 0, z = 0;
+    Vec3f() = default;
+    explicit Vec3f(const Vec3 &v) : x((float) v.x), y((float) v.y), z((float) v.z) { }
+    operator Vec3() const { return { x, y, z }; }
+};
+inline double dot(const Vec3 &a, const Vec3f &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline float round_down(double x) {
+    float f = (float) x;
+    return (double) f > x ? std::nextafter(f, -std::numeric_limits<float>::infinity()) : f;
+}
+inline float round_up(double x) {
+    float f = (float) x;
+    return (double) f < x ? std::nextafter(f, std::numeric_limits<float>::infinity()) : f;
+}
 inline Vec3 cross(const Vec3 &a, const Vec3 &b) {
     return { a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x };
 }

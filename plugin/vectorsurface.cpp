@@ -406,7 +406,7 @@ public:
         return r;
     }
 
-    ScalarBoundingBox3f bbox() const override { return to_bbox(m_tree.nodes[0].box); }
+    ScalarBoundingBox3f bbox() const override { return to_bbox(m_tree.root); }
 
     /// The domain's box, shrunk to the bounds of the pieces it holds: a root
     /// is accepted only inside both, so Embree may cull the rest.
