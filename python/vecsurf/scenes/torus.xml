@@ -1,11 +1,11 @@
 <scene version="3.0.0">
     <!-- The default vecsurf scene: a torus written as a formula, on a floor. -->
-    <default name="spp" value="64"/>
+    <default name="spp" value="32"/>
     <default name="resx" value="512"/>
     <default name="resy" value="512"/>
 
     <integrator type="path">
-        <integer name="max_depth" value="6"/>
+        <integer name="max_depth" value="5"/>
     </integrator>
 
     <sensor type="perspective">
