@@ -1,16 +1,18 @@
 /*
     domain_iteration.h -- the ray/surface intersection inside one domain, and
-    a front-to-back walk of the whole classification tree.
+    a walk of the whole classification tree (for direct calls from Python).
 
     Inside a domain the surface is one or a few pieces, each with a parameter
     rectangle and a linearization at its centre. For a ray o + t d the
     iteration solves o + t d = F(u, v) as two equations in (u, v): the ray is
     the intersection of two planes with normals e1, e2 perpendicular to d, and
     Newton's method drives (e1 . (F - o), e2 . (F - o)) to zero (Kajiya's
-    formulation). Seeds are the points of the ray inside the piece's bounds,
-    mapped to (u, v) through the linearization: the middle first, then the
-    entry (a nearer root) or, failing that, the exit. Up to three roots per
-    piece; the nearest one inside the domain and the ray's [0, maxt] is kept.
+    formulation). Seeds are points of the ray inside the piece's bounds,
+    mapped to (u, v) on the piece's quadratic Taylor model: the middle first,
+    then the entry or the exit when that run fails. A ray steeper than the
+    piece's normal cone crosses it at most once; other rays get up to three
+    roots, looking for a nearer one after each. The nearest root inside the
+    domain and the ray's [0, maxt] is kept.
 */
 
 #pragma once
@@ -19,6 +21,8 @@
 
 namespace vecsurf {
 
+// Build with -DVECSURF_COUNTERS to count the work of the iteration (see
+// docs/performance.md); str(shape) then prints the counts.
 #if defined(VECSURF_COUNTERS)
 struct Counters { uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fail_evals = 0, fails = 0, packets = 0, lanes = 0, beyond = 0, outside = 0; };
 inline Counters counters;
@@ -101,7 +105,6 @@ public:
             if (found && !any_hit && h.t > pa + separation && !single) {
                 // The ray is within the piece's normal cone of tangency, so it may
                 // cross the piece again before the root found: look from the entry
-                // and from halfway to that root
                 // and from halfway to that root. Seeds are projected through the
                 // tangent plane at the root found: the model would send a seed
                 // between two close roots to either of them.
@@ -109,19 +112,13 @@ public:
                 double t1 = h.t;
                 SurfacePoint at = m_s.eval(h.u_unwrapped, h.v_unwrapped);
                 for (double ts : { pa, 0.5 * (pa + t1) })
-#if defined(VECSURF_DEBUG)
-                    if (auto sd = project(at, h, ray.o + ray.d * ts, pc); std::printf("retry ts=%g seed %g %g\n", ts, sd.first, sd.second))
-#endif
-                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) == Status::Hit &&
+                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) ==
+                            Status::Hit &&
                         h2.t < t1 - separation) {
                         h = h2;
                         break;
                     }
             }
-#if defined(VECSURF_DEBUG)
-            std::printf("domain %u piece %u: [%g, %g] t=%g cos=%g sin_spread=%g\n", index, q, pa,
-                        pb, h.t, std::abs(dot(ray.d, pc.n0)) / len_d, pc.sin_spread);
-#endif
             if (h.t < best.t) {
                 best = h;
                 best.domain = index;
@@ -131,7 +128,8 @@ public:
         return best;
     }
 
-    /// The nearest hit over all domains (the paper's own descent of the tree).
+    /// The nearest hit over all domains: a descent of the tree, pruned by the
+    /// nearest hit so far.
     Hit intersect_tree(const RayD &ray) const {
         Hit best;
         walk(ray, 0, m_tree.root, best);
@@ -279,9 +277,6 @@ private:
                 converged = true;
                 break;
             }
-#if defined(VECSURF_DEBUG)
-            std::printf("   newton %d: u=%g v=%g g=%g step=%g\n", it, u, v, g, step);
-#endif
             if (nu == u && nv == v) break;  // pinned at the border, no progress
             u = nu;
             v = nv;

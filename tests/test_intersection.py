@@ -44,6 +44,14 @@ def check_against_truth(valid, t, n, truth_hit, truth_t, truth_n, d, dist_of_hit
     return holes, false_hits, rel_t, ang, np.count_nonzero(must_hit)
 
 
+def assert_bounds(name, min_fraction, holes, false_hits, rel_t, ang, count):
+    assert count > min_fraction * N_RAYS, f"too few rays must hit the {name}: {count}"
+    assert holes == 0, f"{holes} of {count} rays that must hit the {name} missed it"
+    assert false_hits == 0, f"{false_hits} rays hit off the {name}"
+    assert rel_t.max() <= T_REL, f"max relative t error {rel_t.max():.3g}"
+    assert ang.max() <= N_ANGLE, f"max normal error {ang.max():.3g} rad"
+
+
 def test_sphere_closed_form(variant_llvm):
     scene = mi.load_dict({"type": "scene", "s": SPHERE})
     rng = np.random.default_rng(1)
@@ -51,12 +59,7 @@ def test_sphere_closed_form(variant_llvm):
     valid, t, n, p, _ = trace(scene, o, d)
     hit, tt, tn = sphere_hits(o, d)
     dist = np.abs(np.linalg.norm(p, axis=1) - 1.0)
-    holes, false_hits, rel_t, ang, count = check_against_truth(valid, t, n, hit, tt, tn, d, dist)
-    assert count > 0.3 * N_RAYS
-    assert holes == 0, f"{holes} of {count} rays that must hit the sphere missed it"
-    assert false_hits == 0, f"{false_hits} rays hit off the sphere"
-    assert rel_t.max() <= T_REL, f"max relative t error {rel_t.max():.3g}"
-    assert ang.max() <= N_ANGLE, f"max normal error {ang.max():.3g} rad"
+    assert_bounds("sphere", 0.3, *check_against_truth(valid, t, n, hit, tt, tn, d, dist))
 
 
 def torus_scene(to_world=None):
@@ -72,13 +75,8 @@ def test_torus_closed_form(variant_llvm):
     o, d = random_rays(N_RAYS, [-1.35, -1.35, -0.35], [1.35, 1.35, 0.35], rng)
     valid, t, n, p, _ = trace(scene, o, d)
     hit, tt, tn = torus_hits(o, d)
-    holes, false_hits, rel_t, ang, count = check_against_truth(
-        valid, t, n, hit, tt, tn, d, torus_distance(p))
-    assert count > 0.2 * N_RAYS
-    assert holes == 0, f"{holes} of {count} rays that must hit the torus missed it"
-    assert false_hits == 0, f"{false_hits} rays hit off the torus"
-    assert rel_t.max() <= T_REL, f"max relative t error {rel_t.max():.3g}"
-    assert ang.max() <= N_ANGLE, f"max normal error {ang.max():.3g} rad"
+    assert_bounds("torus", 0.2, *check_against_truth(valid, t, n, hit, tt, tn, d,
+                                                     torus_distance(p)))
 
 
 def test_torus_affine_transform(variant_llvm):
@@ -110,12 +108,8 @@ def test_torus_affine_transform(variant_llvm):
     # distance in world units, bounded through the smallest singular value
     smin = np.linalg.svd(M[:3, :3], compute_uv=False).min()
     dist = torus_distance(p_obj) * smin
-    holes, false_hits, rel_t, ang, count = check_against_truth(valid, t, n, hit, tt, tn, d, dist)
-    assert count > 0.2 * N_RAYS
-    assert holes == 0, f"{holes} of {count} rays that must hit the torus missed it"
-    assert false_hits == 0, f"{false_hits} rays hit off the torus"
-    assert rel_t.max() <= T_REL, f"max relative t error {rel_t.max():.3g}"
-    assert ang.max() <= N_ANGLE, f"max normal error {ang.max():.3g} rad"
+    assert_bounds("transformed torus", 0.2,
+                  *check_against_truth(valid, t, n, hit, tt, tn, d, dist))
 
 
 def test_direct_call_matches_scene(variant_llvm):
