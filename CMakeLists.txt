@@ -19,24 +19,31 @@ python_path(DR_DIR "import drjit, os; print(os.path.dirname(drjit.__file__))")
 python_path(NB_INC "import nanobind; print(nanobind.include_dir())")
 python_path(NB_DIR "import nanobind, os; print(os.path.dirname(nanobind.__file__))")
 
-add_library(vectorsurface MODULE plugin/vectorsurface.cpp)
-set_target_properties(vectorsurface PROPERTIES
-  PREFIX ""
-  CXX_STANDARD 17
-  CXX_STANDARD_REQUIRED ON
-  CXX_VISIBILITY_PRESET hidden
-  POSITION_INDEPENDENT_CODE ON
-  # vecsurf/plugins/ -> site-packages/{mitsuba,drjit}
-  INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
-  BUILD_RPATH "${MI_DIR};${DR_DIR}")
-target_include_directories(vectorsurface PRIVATE
-  "${MI_DIR}/include" "${DR_DIR}/include" "${NB_INC}"
-  "${NB_DIR}/ext/robin_map/include")
-target_compile_options(vectorsurface PRIVATE -O3 -march=haswell -fno-strict-aliasing -fno-math-errno)
-target_compile_definitions(vectorsurface PRIVATE
-  MI_ENABLE_LLVM=1 MI_ENABLE_CUDA=1 MI_ENABLE_EMBREE=1 MI_ENABLE_AUTODIFF=1
-  LITTLE_ENDIAN NDEBUG)
-target_link_libraries(vectorsurface PRIVATE
-  "${MI_DIR}/libmitsuba.so" "${DR_DIR}/libdrjit-core.so" "${DR_DIR}/libdrjit-extra.so")
+# One module per plugin; Mitsuba's plugin manager finds plugins/<name>.so
+function(vecsurf_plugin name)
+  add_library(${name} MODULE plugin/${name}.cpp)
+  set_target_properties(${name} PROPERTIES
+    PREFIX ""
+    CXX_STANDARD 17
+    CXX_STANDARD_REQUIRED ON
+    CXX_VISIBILITY_PRESET hidden
+    POSITION_INDEPENDENT_CODE ON
+    # vecsurf/plugins/ -> site-packages/{mitsuba,drjit}
+    INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
+    BUILD_RPATH "${MI_DIR};${DR_DIR}")
+  target_include_directories(${name} PRIVATE
+    "${MI_DIR}/include" "${DR_DIR}/include" "${NB_INC}"
+    "${NB_DIR}/ext/robin_map/include"
+    # after the wheel's headers: supplies one header the wheel leaves out
+    "${CMAKE_CURRENT_SOURCE_DIR}/plugin/compat")
+  target_compile_options(${name} PRIVATE -O3 -march=haswell -fno-strict-aliasing -fno-math-errno)
+  target_compile_definitions(${name} PRIVATE
+    MI_ENABLE_LLVM=1 MI_ENABLE_CUDA=1 MI_ENABLE_EMBREE=1 MI_ENABLE_AUTODIFF=1
+    LITTLE_ENDIAN NDEBUG)
+  target_link_libraries(${name} PRIVATE
+    "${MI_DIR}/libmitsuba.so" "${DR_DIR}/libdrjit-core.so" "${DR_DIR}/libdrjit-extra.so")
+  install(TARGETS ${name} LIBRARY DESTINATION vecsurf/plugins)
+endfunction()
 
-install(TARGETS vectorsurface LIBRARY DESTINATION vecsurf/plugins)
+vecsurf_plugin(vectorsurface)
+vecsurf_plugin(vectormesh)

@@ -212,29 +212,6 @@ public:
         return std::move(m_tree);
     }
 
-    /// Check whether the ends of a parameter range map to the same points.
-    static void detect_wrap(Surface &s) {
-        const int n = 33;
-        double diag = 0, gap_u = 0, gap_v = 0;
-        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
-        for (int i = 0; i < n; ++i) {
-            double t = (double) i / (n - 1);
-            double u = s.u_min + t * (s.u_max - s.u_min), v = s.v_min + t * (s.v_max - s.v_min);
-            Vec3 a = s.eval(s.u_min, v).p, b = s.eval(s.u_max, v).p;
-            Vec3 c = s.eval(u, s.v_min).p, d = s.eval(u, s.v_max).p;
-            gap_u = std::max(gap_u, norm(a - b));
-            gap_v = std::max(gap_v, norm(c - d));
-            for (const Vec3 &p : { a, b, c, d })
-                for (int k = 0; k < 3; ++k) {
-                    lo[k] = std::min(lo[k], p[k]);
-                    hi[k] = std::max(hi[k], p[k]);
-                }
-        }
-        diag = norm(hi - lo);
-        s.wrap_u = gap_u <= 1e-9 * diag;
-        s.wrap_v = gap_v <= 1e-9 * diag;
-    }
-
 private:
     // ---------------------------------------------------------------
     //  Stage 1: the sampling step (8)

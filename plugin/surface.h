@@ -11,6 +11,7 @@
 
 #include "expression.h"
 
+#include <algorithm>
 #include <limits>
 #include <vector>
 
@@ -55,6 +56,11 @@ struct SurfacePoint {
     Vec3 p, fu, fv;
 };
 
+/// ... and its second derivatives.
+struct SurfacePoint2 : SurfacePoint {
+    Vec3 fuu, fuv, fvv;
+};
+
 struct Surface {
     Program program;
     double u_min = 0, u_max = 1, v_min = 0, v_max = 1;
@@ -62,6 +68,7 @@ struct Surface {
     bool wrap_u = false, wrap_v = false;  ///< F(u_min, v) == F(u_max, v), ...
 
     using ScalarJet = Jet<double, 1, ScalarMath>;
+    using ScalarJet2 = Jet<double, 2, ScalarMath>;
 
     /// Map a parameter into its range when it wraps around.
     static double wrap(double x, double lo, double hi) {
@@ -102,6 +109,70 @@ struct Surface {
             s.p[i] = m[0] * out[0].v + m[1] * out[1].v + m[2] * out[2].v + m[3];
             s.fu[i] = m[0] * out[0].du + m[1] * out[1].du + m[2] * out[2].du;
             s.fv[i] = m[0] * out[0].dv + m[1] * out[1].dv + m[2] * out[2].dv;
+        }
+        return s;
+    }
+
+    /// Decide whether the ends of each parameter range map to the same points
+    /// (then that parameter wraps around: no seam in the tree or the mesh).
+    void detect_wrap() {
+        wrap_u = wrap_v = false;  // evaluate the true ends
+        const int n = 33;
+        double gap_u = 0, gap_v = 0;
+        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+        for (int i = 0; i < n; ++i) {
+            double t = (double) i / (n - 1);
+            double u = u_min + t * (u_max - u_min), v = v_min + t * (v_max - v_min);
+            Vec3 a = eval(u_min, v).p, b = eval(u_max, v).p;
+            Vec3 c = eval(u, v_min).p, d = eval(u, v_max).p;
+            gap_u = std::max(gap_u, norm(a - b));
+            gap_v = std::max(gap_v, norm(c - d));
+            for (const Vec3 &p : { a, b, c, d })
+                for (int k = 0; k < 3; ++k) {
+                    lo[k] = std::min(lo[k], p[k]);
+                    hi[k] = std::max(hi[k], p[k]);
+                }
+        }
+        double diag = norm(hi - lo);
+        wrap_u = gap_u <= 1e-9 * diag;
+        wrap_v = gap_v <= 1e-9 * diag;
+    }
+
+    /// Unit normal F_u x F_v; where it vanishes (a pole, an apex) the normal a
+    /// hair inside the parameter domain, as vectorsurface's interaction does.
+    Vec3 normal(double u, double v) const {
+        SurfacePoint s = eval(u, v);
+        Vec3 n = cross(s.fu, s.fv);
+        double len = norm(n);
+        if (!(len > 1e-6 * norm(s.fu) * norm(s.fv)) || len == 0) {
+            double cu = 0.5 * (u_min + u_max), cv = 0.5 * (v_min + v_max);
+            double eu = 1e-4 * (u_max - u_min), ev = 1e-4 * (v_max - v_min);
+            SurfacePoint t = eval(u + (u < cu ? eu : -eu), v + (v < cv ? ev : -ev));
+            n = cross(t.fu, t.fv);
+            len = norm(n);
+        }
+        return len > 0 ? n * (1.0 / len) : Vec3(0, 0, 1);
+    }
+
+    /// World-space F with first and second derivatives (for tessellation bounds).
+    SurfacePoint2 eval2(double u, double v) const {
+        thread_local std::vector<ScalarJet2> regs;
+        if (regs.size() < program.size())
+            regs.resize(program.size());
+        ScalarJet2 out[3];
+        evaluate<2, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs.data(), out);
+        SurfacePoint2 s;
+        for (int i = 0; i < 3; ++i) {
+            const double *m = to_world[i];
+            auto lin = [&](double ScalarJet2::*f) {
+                return m[0] * (out[0].*f) + m[1] * (out[1].*f) + m[2] * (out[2].*f);
+            };
+            s.p[i] = lin(&ScalarJet2::v) + m[3];
+            s.fu[i] = lin(&ScalarJet2::du);
+            s.fv[i] = lin(&ScalarJet2::dv);
+            s.fuu[i] = lin(&ScalarJet2::uu);
+            s.fuv[i] = lin(&ScalarJet2::uv);
+            s.fvv[i] = lin(&ScalarJet2::vv);
         }
         return s;
     }

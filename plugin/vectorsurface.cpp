@@ -7,6 +7,7 @@
 #include <mitsuba/render/shape.h>
 
 #include "domain_iteration.h"
+#include "surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)
 
@@ -163,7 +164,7 @@ public:
                   "scalar_spectral_polarized.");
 
         m_flip_normals = props.get<bool>("flip_normals", false);
-        read_surface(props);
+        m_surface = read_surface(props, "vectorsurface", m_expr);
         read_tree_parameters(props);
         m_explicit_min_distance = props.has_property("min_distance");
         if (m_explicit_min_distance)
@@ -180,85 +181,6 @@ public:
     // =============================================================
     //! @{ \name Construction: the surface language and the tree
     // =============================================================
-
-    static bool is_reserved(std::string_view name) {
-        static const char *reserved[] = { "x", "y", "z", "u_min", "u_max", "v_min", "v_max",
-                                          "gamma", "min_distance", "max_depth", "neighbors",
-                                          "split", "max_normal_angle", "max_samples",
-                                          "flip_normals", "to_world" };
-        for (const char *r : reserved)
-            if (name == r) return true;
-        return false;
-    }
-
-    void read_surface(const Properties &props) {
-        using PType = Properties::Type;
-        std::map<std::string, double> constants = { { "pi", dr::Pi<double> },
-                                                     { "e", dr::E<double> } };
-        for (auto &k : props) {
-            std::string name(k.name());
-            if (is_reserved(name) || (k.type() != PType::Float && k.type() != PType::Integer))
-                continue;
-            if (name == "u" || name == "v" || name == "pi" || name == "e")
-                Throw("vectorsurface: the property '%s' has a reserved name (u, v, pi and e "
-                      "are built in); rename it", name);
-            double value = k.type() == PType::Float ? (double) k.template get<double>()
-                                                    : (double) k.template get<int64_t>();
-            if (!std::isfinite(value))
-                Throw("vectorsurface: the constant '%s' is not finite (%f)", name, value);
-            constants[name] = value;
-        }
-
-        vecsurf::Parser parser(constants);
-        auto range = [&](const char *name, double def) -> double {
-            if (!props.has_property(name)) return def;
-            double value;
-            if (props.type(name) == PType::String) {
-                std::string text = props.get<std::string>(name);
-                try {
-                    value = parser.parse_constant(text);
-                } catch (const vecsurf::ExpressionError &e) {
-                    Throw("vectorsurface: parameter '%s': %s", name, e.what());
-                }
-            } else if (props.type(name) == PType::Integer) {
-                value = (double) props.get<int64_t>(name);
-            } else {
-                value = (double) props.get<double>(name);
-            }
-            if (!std::isfinite(value))
-                Throw("vectorsurface: parameter '%s' is not finite (%f)", name, value);
-            return value;
-        };
-        m_surface.u_min = range("u_min", 0.0);
-        m_surface.u_max = range("u_max", 1.0);
-        m_surface.v_min = range("v_min", 0.0);
-        m_surface.v_max = range("v_max", 1.0);
-        if (!(m_surface.u_min < m_surface.u_max))
-            Throw("vectorsurface: 'u_min' (%f) must be smaller than 'u_max' (%f)",
-                  m_surface.u_min, m_surface.u_max);
-        if (!(m_surface.v_min < m_surface.v_max))
-            Throw("vectorsurface: 'v_min' (%f) must be smaller than 'v_max' (%f)",
-                  m_surface.v_min, m_surface.v_max);
-
-        const char *names[3] = { "x", "y", "z" };
-        for (int i = 0; i < 3; ++i) {
-            if (!props.has_property(names[i]))
-                Throw("vectorsurface: parameter '%s' is missing: give the %s coordinate of "
-                      "the surface as <string name=\"%s\" value=\"...\"/>, an expression in u "
-                      "and v", names[i], names[i], names[i]);
-            if (props.type(names[i]) != PType::String)
-                Throw("vectorsurface: parameter '%s' must be a string holding an "
-                      "expression in u and v", names[i]);
-            m_expr[i] = props.get<std::string>(names[i]);
-            try {
-                parser.program().out[i] = parser.parse(m_expr[i]);
-            } catch (const vecsurf::ExpressionError &e) {
-                Throw("vectorsurface: parameter '%s': %s", names[i], e.what());
-            }
-        }
-        m_surface.program = parser.program();
-        vecsurf::Parser::pair_sincos(m_surface.program);
-    }
 
     void read_tree_parameters(const Properties &props) {
         m_params.gamma = props.get<ScalarFloat>("gamma", (ScalarFloat) std::ldexp(1.0, -10));
@@ -291,14 +213,11 @@ public:
 
     /// Build the classification tree for the current to_world.
     void build() {
-        ScalarAffineTransform4f M = m_to_world.scalar();
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 4; ++c)
-                m_surface.to_world[r][c] = (double) M.matrix(r, c);
+        set_to_world(m_surface, m_to_world.scalar());
 
         vecsurf::TreeParameters params = m_params;
         try {
-            vecsurf::TreeBuilder::detect_wrap(m_surface);
+            m_surface.detect_wrap();
             if (!m_explicit_min_distance) {
                 params.min_distance = bbox_diagonal_estimate();
                 params.default_sample_budget = DefaultSampleBudget;

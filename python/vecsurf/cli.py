@@ -1,4 +1,4 @@
-"""Command-line tools: ``python -m vecsurf {plugin-dir,render,bench}``."""
+"""Command-line tools: ``python -m vecsurf {plugin-dir,render,tessellate,bench}``."""
 
 from __future__ import annotations
 
@@ -99,6 +99,51 @@ def _summary(shape) -> str:
     return "vectorsurface: " + "; ".join(lines)
 
 
+def as_meshes(xml_text: str, chord_error=None, res=None) -> str:
+    """The same scene or shape with every vectorsurface swapped for a vectormesh."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml_text)
+    for el in root.iter("shape"):
+        if el.get("type") != "vectorsurface":
+            continue
+        el.set("type", "vectormesh")
+        if res is not None:
+            ET.SubElement(el, "integer", name="u_res", value=str(res[0]))
+            ET.SubElement(el, "integer", name="v_res", value=str(res[1]))
+        elif chord_error is not None:
+            ET.SubElement(el, "float", name="chord_error", value=repr(float(chord_error)))
+    return ET.tostring(root, encoding="unicode")
+
+
+def cmd_tessellate(args) -> int:
+    import mitsuba as mi
+
+    _set_variant(args.variant)
+    path = Path(args.input)
+    if not path.exists():
+        print(f"vecsurf: no such file: {path}", file=sys.stderr)
+        return 2
+    mi.file_resolver().prepend(str(path.resolve().parent))
+    try:
+        obj = mi.load_string(as_meshes(path.read_text(), args.chord_error, args.res))
+    except Exception as e:
+        print(f"vecsurf: could not load {path}:\n{e}", file=sys.stderr)
+        return 2
+    shapes = obj.shapes() if isinstance(obj, mi.Scene) else [obj]
+    meshes = [s for s in shapes if s.class_name() == "VectorMesh"]
+    if not meshes:
+        print(f"vecsurf: {path} holds no vectorsurface or vectormesh shape", file=sys.stderr)
+        return 2
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for k, mesh in enumerate(meshes):
+        target = out if len(meshes) == 1 else out.with_name(f"{out.stem}_{k}{out.suffix}")
+        mesh.write_ply(str(target))
+        print(f"{target}: {mesh.face_count()} triangles, {mesh.vertex_count()} vertices")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from vecsurf import bench
 
@@ -127,6 +172,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set a scene <default> parameter; may repeat")
     s.add_argument("-v", "--verbose", action="store_true", help="print the full tree statistics")
     s.set_defaults(func=cmd_render)
+
+    s = sub.add_parser("tessellate", help="write the surfaces of a scene or shape XML as PLY meshes")
+    s.add_argument("input", help="scene or shape XML holding vectorsurface (or vectormesh) shapes")
+    s.add_argument("-o", "--output", default="surface.ply",
+                   help="PLY file; with several surfaces, _0, _1, ... are appended")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--chord-error", type=float,
+                   help="target distance mesh to surface, world units (default: 0.001 x diagonal)")
+    g.add_argument("--res", type=int, nargs=2, metavar=("U", "V"), help="grid cells along u and v")
+    s.add_argument("--variant", default="scalar_rgb", help="Mitsuba variant (default: scalar_rgb)")
+    s.set_defaults(func=cmd_tessellate)
 
     s = sub.add_parser("bench", help="render-time ratios against the built-in sphere and a mesh")
     s.add_argument("--variant", default="llvm_ad_rgb")

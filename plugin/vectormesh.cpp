@@ -1,0 +1,231 @@
+#include <mitsuba/core/fwd.h>
+#include <mitsuba/core/properties.h>
+#include <mitsuba/core/transform.h>
+#include <mitsuba/render/fwd.h>
+#include <mitsuba/render/mesh.h>
+
+#include "surface_properties.h"
+
+NAMESPACE_BEGIN(mitsuba)
+
+/**!
+
+.. _shape-vectormesh:
+
+Tessellated vector-defined surface (:monosp:`vectormesh`)
+---------------------------------------------------------
+
+The surface of a :ref:`vectorsurface <shape-vectorsurface>` as a triangle mesh: the same
+parameters read by the same code (so swapping ``type="vectorsurface"`` for
+``type="vectormesh"`` in a scene is all it takes), plus the tessellation. It is a real
+Mitsuba ``Mesh``: a reference for image comparisons, and a mesh to export
+(``python -m vecsurf tessellate``).
+
+.. pluginparameters::
+
+ * - x, y, z, u_min, u_max, v_min, v_max, (named constants), flip_normals, to_world
+   - (as vectorsurface)
+   - The surface, exactly as for ``vectorsurface``. Its tree parameters (``gamma``,
+     ``min_distance``, ``max_depth``, ``neighbors``, ``split``, ``max_normal_angle``,
+     ``max_samples``) are accepted and ignored.
+
+ * - u_res, v_res
+   - |int|
+   - Number of grid cells along u and v (each cell is two triangles). When both are
+     given they win over ``chord_error``.
+
+ * - chord_error
+   - |float|
+   - Target distance between the mesh and the surface, in world units. The cells are
+     chosen so that (|F_uu| + |F_uv|) du^2 / 8 and (|F_vv| + |F_uv|) dv^2 / 8 stay below
+     half of it each, with the second derivatives' maxima taken on a 65 x 65 grid.
+     (Default: 0.001 times the bounding-box diagonal)
+
+ * - max_triangles
+   - |int|
+   - Refuse a tessellation with more triangles than this. (Default: 33554432)
+
+Vertices carry the exact position F(u, v), the exact normal F_u x F_v normalized (at a
+pole or an apex, where it vanishes, the normal a hair inside the parameter domain, never
+NaN), and the texture coordinate ((u - u_min)/(u_max - u_min), (v - v_min)/(v_max -
+v_min)), as the hits of ``vectorsurface`` do. Where a parameter wraps around (a torus,
+the longitude of a sphere) the seam's vertices repeat the first column's positions bit
+for bit, so the mesh is closed there while the texture coordinates run from 0 to 1.
+Triangles of zero area (on a row of parameters that maps to one point) are left out.
+ */
+
+template <typename Float, typename Spectrum>
+class VectorMesh final : public Mesh<Float, Spectrum> {
+public:
+    MI_IMPORT_BASE(Mesh, m_name, m_bbox, m_to_world, m_vertex_count, m_face_count,
+                   m_vertex_positions, m_vertex_normals, m_vertex_texcoords, m_faces,
+                   initialize)
+    MI_IMPORT_TYPES()
+
+    using typename Base::ScalarSize;
+    using typename Base::ScalarIndex;
+    using typename Base::FloatStorage;
+
+    VectorMesh(const Properties &props) : Base(props) {
+        std::string expr[3];
+        vecsurf::Surface s = read_surface(props, "vectormesh", expr);
+        set_to_world(s, m_to_world.scalar());
+        s.detect_wrap();
+        // vectorsurface's tree parameters: accepted, so that a scene can swap types
+        for (const char *name : { "gamma", "min_distance", "max_depth", "neighbors", "split",
+                                  "max_normal_angle", "max_samples" })
+            props.mark_queried(name);
+        bool flip = props.get<bool>("flip_normals", false);
+        m_name = props.id().empty() ? std::string("vectormesh") : std::string(props.id());
+
+        auto [nu, nv] = resolution(props, s);
+        tessellate(s, nu, nv, flip);
+        initialize();
+    }
+
+    // =============================================================
+    //! @{ \name Tessellation
+    // =============================================================
+
+    /// Cells along u and v: given, or from the target chord error.
+    static std::pair<uint32_t, uint32_t> resolution(const Properties &props,
+                                                     const vecsurf::Surface &s) {
+        int64_t max_tris = props.get<int64_t>("max_triangles", 1ll << 25);
+        int64_t ures = props.get<int64_t>("u_res", 0), vres = props.get<int64_t>("v_res", 0);
+        if (props.has_property("u_res") != props.has_property("v_res"))
+            Throw("vectormesh: give both 'u_res' and 'v_res', or neither (then "
+                  "'chord_error' sets them)");
+        double nu, nv;
+        if (props.has_property("u_res")) {
+            if (ures < 1 || vres < 1)
+                Throw("vectormesh: 'u_res' and 'v_res' must be at least 1 (they are %d, %d)",
+                      ures, vres);
+            nu = (double) ures;
+            nv = (double) vres;
+        } else {
+            const int G = 65;
+            double muu = 0, muv = 0, mvv = 0;
+            vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+            for (int i = 0; i < G; ++i)
+                for (int j = 0; j < G; ++j) {
+                    vecsurf::SurfacePoint2 p =
+                        s.eval2(s.u_min + (s.u_max - s.u_min) * i / (G - 1),
+                                s.v_min + (s.v_max - s.v_min) * j / (G - 1));
+                    if (!std::isfinite(p.p.x + p.p.y + p.p.z))
+                        Throw("vectormesh: the surface is not finite everywhere on its "
+                              "parameter ranges: an expression is undefined there. Restrict "
+                              "u_min/u_max/v_min/v_max");
+                    muu = std::max(muu, vecsurf::norm(p.fuu));
+                    muv = std::max(muv, vecsurf::norm(p.fuv));
+                    mvv = std::max(mvv, vecsurf::norm(p.fvv));
+                    for (int a = 0; a < 3; ++a) {
+                        lo[a] = std::min(lo[a], p.p[a]);
+                        hi[a] = std::max(hi[a], p.p[a]);
+                    }
+                }
+            double eps = props.get<double>("chord_error", 1e-3 * vecsurf::norm(hi - lo));
+            if (!(eps > 0) || !std::isfinite(eps))
+                Throw("vectormesh: 'chord_error' must be a finite number > 0 (it is %f)", eps);
+            auto cells = [&](double range, double m) {
+                // each direction gets half of the budget: at a triangle's
+                // centre the two deviations add up
+                return m > 0 ? std::ceil(range / std::sqrt(4.0 * eps / m)) : 1.0;
+            };
+            nu = cells(s.u_max - s.u_min, muu + muv);
+            nv = cells(s.v_max - s.v_min, mvv + muv);
+        }
+        // A wrapped parameter needs 3 cells at least to enclose anything
+        nu = std::max(nu, s.wrap_u ? 3.0 : 1.0);
+        nv = std::max(nv, s.wrap_v ? 3.0 : 1.0);
+        if (2.0 * nu * nv > (double) max_tris)
+            Throw("vectormesh: the tessellation needs %.0f x %.0f cells = %.0f triangles, more "
+                  "than max_triangles = %d. Increase 'chord_error' or lower 'u_res'/'v_res'",
+                  nu, nv, 2.0 * nu * nv, max_tris);
+        return { (uint32_t) nu, (uint32_t) nv };
+    }
+
+    void tessellate(const vecsurf::Surface &s, uint32_t nu, uint32_t nv, bool flip) {
+        uint32_t cu = nu + 1, cv = nv + 1;
+        size_t nvert = (size_t) cu * cv;
+        std::vector<float> pos(3 * nvert), nrm(3 * nvert), uv(2 * nvert);
+        for (uint32_t i = 0; i < cu; ++i)
+            for (uint32_t j = 0; j < cv; ++j) {
+                // The seam repeats the first row/column exactly (a closed mesh)
+                uint32_t ie = (s.wrap_u && i == nu) ? 0 : i, je = (s.wrap_v && j == nv) ? 0 : j;
+                double u = s.u_min + (s.u_max - s.u_min) * ie / nu,
+                       v = s.v_min + (s.v_max - s.v_min) * je / nv;
+                vecsurf::SurfacePoint p = s.eval(u, v);
+                vecsurf::Vec3 n = s.normal(u, v);
+                if (flip) n = n * -1.0;
+                size_t k = (size_t) i * cv + j;
+                for (int a = 0; a < 3; ++a) {
+                    pos[3 * k + a] = (float) p.p[a];
+                    nrm[3 * k + a] = (float) n[a];
+                }
+                uv[2 * k] = (float) i / nu;
+                uv[2 * k + 1] = (float) j / nv;
+                if (!std::isfinite(pos[3 * k] + pos[3 * k + 1] + pos[3 * k + 2]))
+                    Throw("vectormesh: the surface is not finite at u = %f, v = %f: an "
+                          "expression is undefined there. Restrict u_min/u_max/v_min/v_max",
+                          u, v);
+                m_bbox.expand(ScalarPoint3f(pos[3 * k], pos[3 * k + 1], pos[3 * k + 2]));
+            }
+
+        std::vector<uint32_t> faces;
+        faces.reserve((size_t) 6 * nu * nv);
+        auto at = [&](uint32_t k) {
+            return vecsurf::Vec3(pos[3 * k], pos[3 * k + 1], pos[3 * k + 2]);
+        };
+        auto add = [&](uint32_t a, uint32_t b, uint32_t c) {
+            // Zero-area triangles (two corners on one pole, to rounding) are left out
+            vecsurf::Vec3 e1 = at(b) - at(a), e2 = at(c) - at(a);
+            double longest = std::max({ vecsurf::dot(e1, e1), vecsurf::dot(e2, e2),
+                                        vecsurf::dot(e2 - e1, e2 - e1) });
+            if (vecsurf::norm(vecsurf::cross(e1, e2)) <= 1e-7 * longest) return;
+            if (flip) std::swap(b, c);
+            faces.insert(faces.end(), { a, b, c });
+        };
+        for (uint32_t i = 0; i < nu; ++i)
+            for (uint32_t j = 0; j < nv; ++j) {
+                uint32_t a = i * cv + j, b = (i + 1) * cv + j, c = (i + 1) * cv + j + 1,
+                         d = i * cv + j + 1;
+                // (a, b, c) winds like F_u x F_v
+                add(a, b, c);
+                add(a, c, d);
+            }
+
+        m_vertex_count = (ScalarSize) nvert;
+        m_face_count = (ScalarSize) (faces.size() / 3);
+        m_faces = dr::load<DynamicBuffer<UInt32>>(faces.data(), faces.size());
+        m_vertex_positions = dr::load<FloatStorage>(pos.data(), pos.size());
+        m_vertex_normals = dr::load<FloatStorage>(nrm.data(), nrm.size());
+        m_vertex_texcoords = dr::load<FloatStorage>(uv.data(), uv.size());
+        m_cells_u = nu;
+        m_cells_v = nv;
+    }
+
+    //! @}
+    // =============================================================
+
+    std::string to_string() const override {
+        std::ostringstream oss;
+        oss << "VectorMesh[" << std::endl
+            << "  name = \"" << m_name << "\"," << std::endl
+            << "  cells = " << m_cells_u << " x " << m_cells_v << "," << std::endl
+            << "  vertex_count = " << m_vertex_count << "," << std::endl
+            << "  face_count = " << m_face_count << "," << std::endl
+            << "  bbox = " << string::indent(m_bbox) << std::endl
+            << "]";
+        return oss.str();
+    }
+
+    MI_DECLARE_CLASS(VectorMesh)
+
+private:
+    uint32_t m_cells_u = 0, m_cells_v = 0;
+
+    MI_TRAVERSE_CB(Base)
+};
+
+MI_EXPORT_PLUGIN(VectorMesh)
+NAMESPACE_END(mitsuba)
