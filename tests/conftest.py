@@ -103,10 +103,11 @@ def torus_distance(p, R=1.0, r=0.35):
 
 
 def torus_normal(p, R=1.0):
-    rho = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
-    c = np.stack([p[:, 0] / rho * R, p[:, 1] / rho * R, np.zeros(len(p))], axis=1)
-    n = p - c
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):  # points on the axis: NaN
+        rho = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
+        c = np.stack([p[:, 0] / rho * R, p[:, 1] / rho * R, np.zeros(len(p))], axis=1)
+        n = p - c
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def torus_hits(o, d, R=1.0, r=0.35):
