@@ -165,3 +165,59 @@ def test_no_self_intersection_acne(variant_llvm):
     assert np.mean(v2[far]) > 0.999
     ok = far & v2
     assert np.median(np.abs(t2[ok] - t_true[ok])) <= 1e-5
+
+
+KLEIN = {"type": "vectorsurface",
+         "x": "(a + cos(u/2)*sin(v) - sin(u/2)*sin(2*v))*cos(u)",
+         "y": "(a + cos(u/2)*sin(v) - sin(u/2)*sin(2*v))*sin(u)",
+         "z": "sin(u/2)*sin(v) + cos(u/2)*sin(2*v)",
+         "u_max": "2*pi", "v_max": "2*pi", "a": 2.0}
+
+
+def test_self_intersecting_surface_nearest_hit(variant_llvm):
+    """The Klein bottle's figure-8 immersion crosses itself: against a fine mesh
+    of it (chord error 1e-5 of its size), the vector surface returns the nearest
+    of the several hits: same distance (to the mesh's error), no holes where the
+    mesh is hit away from grazing."""
+    vec = mi.load_dict({"type": "scene", "s": KLEIN})
+    shape = vec.shapes()[0]
+    lo, hi = np.array(shape.bbox().min), np.array(shape.bbox().max)
+    diag = float(np.linalg.norm(hi - lo))
+    ref = mi.load_dict({"type": "scene", "s": dict(KLEIN, type="vectormesh",
+                                                   chord_error=1e-5 * diag)})
+    rng = np.random.default_rng(15)
+    o, d = random_rays(30_000, lo, hi, rng)
+    va, ta, na, _ = trace(vec, o, d)
+    vb, tb, nb, _ = trace(ref, o, d)
+    cos = np.abs(np.sum(d * nb, axis=1))
+    must = vb & (cos >= 1e-2)
+    assert must.mean() > 0.3
+    assert np.count_nonzero(must & ~va) == 0, "holes in the Klein bottle"
+    both = must & va
+    err = np.abs(ta[both] - tb[both])
+    # the mesh lies within 1e-5 diag of the surface; |cos| >= 1e-2 turns that into
+    # at most 1e-3 diag along the ray
+    assert np.max(err * cos[both]) <= 2e-5 * diag, f"max distance error {err.max():.3g}"
+    assert np.median(err) <= 1e-5 * diag
+
+
+def test_command_line_bad_input(tmp_path):
+    """The render command reports a bad expression with the parameter and the
+    position, exits with 2, and the interpreter is not killed."""
+    import subprocess
+    import sys
+
+    xml = tmp_path / "bad.xml"
+    xml.write_text("""<scene version="3.0.0">
+        <shape type="vectorsurface">
+            <string name="x" value="cos(u)"/> <string name="y" value="sin(u) +"/>
+            <string name="z" value="v"/>
+        </shape>
+    </scene>""")
+    r = subprocess.run([sys.executable, "-m", "vecsurf", "render", str(xml), "-o",
+                        str(tmp_path / "out.exr")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2
+    assert "parameter 'y'" in r.stderr and "end of the expression" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "vecsurf", "tessellate", str(xml), "-o",
+                        str(tmp_path / "out.ply")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "parameter 'y'" in r.stderr
