@@ -96,6 +96,7 @@ struct Piece {
     Vec3f fuu, fuv, fvv;        ///< with these, a Taylor model of F for the seeds
     Vec3f n0;                   ///< mean unit normal (zero if undefined)
     float sin_spread;           ///< sine of the widest angle between a normal and n0
+    bool singular;              ///< holds samples where F_u x F_v = 0 (a pole, an apex)
     float h0, h1;               ///< n0 . F over the piece, padded
     Boxf aabb;                  ///< bounds of the piece, padded
 };
@@ -349,7 +350,10 @@ private:
                         bad = true;
                         bad_at = i;
                     }
-                    double s = (len > 1e-300 && std::isfinite(len)) ? 1.0 / len : 0.0;
+                    // A singular sample (F_u x F_v vanishes against |F_u| |F_v|, as
+                    // at a pole) keeps a zero normal: no direction to judge by
+                    bool singular = !(len > 1e-6 * norm(sp.fu) * norm(sp.fv)) || len == 0;
+                    double s = (!singular && std::isfinite(len)) ? 1.0 / len : 0.0;
                     for (int a = 0; a < 3; ++a) {
                         m_pos[3 * i + a] = (float) q[a];
                         m_nrm[3 * i + a] = (float) (nn[a] * s);
@@ -769,9 +773,13 @@ private:
         // The cone of normals around n0; a ray steeper than it crosses the
         // piece at most once (the piece is a graph over the plane of n0)
         double cos_min = 1.0;
+        pc.singular = false;
         for (uint32_t i : samples) {
             const float *nn = &m_nrm[3 * (size_t) i];
-            if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) continue;
+            if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) {
+                pc.singular = true;
+                continue;
+            }
             cos_min = std::min(cos_min, nn[0] * n0.x + nn[1] * n0.y + nn[2] * n0.z);
         }
         // Between samples the normal turns by at most about one grid step more

@@ -95,11 +95,22 @@ public:
                the ray's range or the domain settles the piece. Only rays within
                the cone of tangency need more seeds. */
             bool single = std::abs(dot(ray.d, pc.n0)) > (double) pc.sin_spread * len_d;
-            Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h);
+            int patience = single ? 2 : 4;
+            Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience);
             if (st == Status::Diverged || (st == Status::Elsewhere && !single)) {
-                st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h);
+                st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h, patience);
                 if (st == Status::Diverged || (st == Status::Elsewhere && !single))
-                    st = newton(ray, f, pc, model.seed(ray, pc, pb), box, h);
+                    st = newton(ray, f, pc, model.seed(ray, pc, pb), box, h, patience);
+            }
+            if (st != Status::Hit && !single && pc.singular) {
+                // A grazing ray that none of the seeds on it reached, on a piece
+                // around a singular point (where the model is poor and Newton's
+                // basins are small): seeds spread over the piece
+                for (int k = 0; k < 9 && st != Status::Hit; ++k) {
+                    double su = (0.5 + k % 3) / 3.0, sv = (0.5 + k / 3) / 3.0;
+                    st = newton(ray, f, pc, { pc.u0 + su * (pc.u1 - pc.u0),
+                                              pc.v0 + sv * (pc.v1 - pc.v0) }, box, h, patience);
+                }
             }
             bool found = st == Status::Hit;
             if (found && !any_hit && h.t > pa + separation && !single) {
@@ -112,8 +123,8 @@ public:
                 double t1 = h.t;
                 SurfacePoint at = m_s.eval(h.u_unwrapped, h.v_unwrapped);
                 for (double ts : { pa, 0.5 * (pa + t1) })
-                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2) ==
-                            Status::Hit &&
+                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
+                               patience) == Status::Hit &&
                         h2.t < t1 - separation) {
                         h = h2;
                         break;
@@ -233,8 +244,9 @@ private:
 
     /// Newton from one seed. Hit: a root in the domain and in [0, maxt];
     /// Elsewhere: a root, but outside them; Diverged: no root from this seed.
+    /// `patience`: how many steps in a row may fail to lower the residual.
     Status newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
-                  const Box &box, Hit &out) const {
+                  const Box &box, Hit &out, int patience) const {
         VECSURF_COUNT(newton);
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
@@ -260,7 +272,7 @@ private:
             // A miss: the residual stops falling (Newton converges monotonically
             // near a root; away from one it wanders)
             if (g < g_best) { g_best = g; worse = 0; }
-            else if (++worse >= 2) break;
+            else if (++worse >= patience) break;
             double j11 = dot(f.e1, sp.fu), j12 = dot(f.e1, sp.fv),
                    j21 = dot(f.e2, sp.fu), j22 = dot(f.e2, sp.fv);
             double det = j11 * j22 - j12 * j21;

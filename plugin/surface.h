@@ -146,7 +146,7 @@ struct Surface {
         double len = norm(n);
         if (!(len > 1e-6 * norm(s.fu) * norm(s.fv)) || len == 0) {
             double cu = 0.5 * (u_min + u_max), cv = 0.5 * (v_min + v_max);
-            double eu = 1e-4 * (u_max - u_min), ev = 1e-4 * (v_max - v_min);
+            double eu = 1e-6 * (u_max - u_min), ev = 1e-6 * (v_max - v_min);
             SurfacePoint t = eval(u + (u < cu ? eu : -eu), v + (v < cv ? ev : -ev));
             n = cross(t.fu, t.fv);
             len = norm(n);

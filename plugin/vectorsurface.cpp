@@ -230,6 +230,15 @@ public:
         m_iteration = std::make_unique<vecsurf::DomainIteration>(m_surface, m_tree);
         m_surface_area = integrate_area();
         m_has_singular = find_singular();
+        // The parameter ranges as floats that lie inside them
+        auto inside = [](double lo, double hi, ScalarFloat &flo, ScalarFloat &fhi) {
+            flo = (ScalarFloat) lo;
+            fhi = (ScalarFloat) hi;
+            if ((double) flo < lo) flo = std::nextafter(flo, fhi);
+            if ((double) fhi > hi) fhi = std::nextafter(fhi, flo);
+        };
+        inside(m_surface.u_min, m_surface.u_max, m_u_lo, m_u_hi);
+        inside(m_surface.v_min, m_surface.v_max, m_v_lo, m_v_hi);
     }
 
     double bbox_diagonal_estimate() const {
@@ -412,14 +421,17 @@ public:
         bool need_dn = has_flag(ray_flags, RayFlags::dNSdUV) ||
                        has_flag(ray_flags, RayFlags::dNGdUV);
 
-        Float u = pi.prim_uv.x(), v = pi.prim_uv.y();
+        // prim_uv travels in single precision: rounding may carry it past the
+        // end of a range (float(pi) > pi), where F_u x F_v can turn around
+        Float u = dr::clip(pi.prim_uv.x(), m_u_lo, m_u_hi),
+              v = dr::clip(pi.prim_uv.y(), m_v_lo, m_v_hi);
         WorldJets J = need_dn ? world_jets<2>(u, v) : world_jets<1>(u, v);
 
         Vector3f N = dr::cross(J.fu, J.fv);
         if (m_has_singular) {
             // Where F_u x F_v vanishes (a pole), take the normal a hair inside
-            Float eps_u = (ScalarFloat) (1e-4 * (m_surface.u_max - m_surface.u_min)),
-                  eps_v = (ScalarFloat) (1e-4 * (m_surface.v_max - m_surface.v_min));
+            Float eps_u = (ScalarFloat) (1e-6 * (m_surface.u_max - m_surface.u_min)),
+                  eps_v = (ScalarFloat) (1e-6 * (m_surface.v_max - m_surface.v_min));
             Float cu = (ScalarFloat) (0.5 * (m_surface.u_min + m_surface.u_max)),
                   cv = (ScalarFloat) (0.5 * (m_surface.v_min + m_surface.v_max));
             Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
@@ -645,6 +657,7 @@ private:
     bool m_explicit_min_distance = false;
     bool m_has_singular = false;
     bool m_flip_normals = false;
+    ScalarFloat m_u_lo = 0, m_u_hi = 1, m_v_lo = 0, m_v_hi = 1;
 
     MI_TRAVERSE_CB(Base)
 };
