@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,35 @@ def random_rays(n: int, lo, hi, rng: np.random.Generator):
 def mi_rays(o: np.ndarray, d: np.ndarray):
     return mi.Ray3f(mi.Point3f(*[mi.Float(o[:, i]) for i in range(3)]),
                     mi.Vector3f(*[mi.Float(d[:, i]) for i in range(3)]))
+
+
+def trace(scene, o, d, maxt=None):
+    """Intersect rays with a scene: (valid, t, n, p, uv) as float64 numpy arrays."""
+    ray = mi_rays(np.asarray(o, np.float32), np.asarray(d, np.float32))
+    if maxt is not None:
+        ray.maxt = mi.Float(np.asarray(maxt, np.float32))
+    si = scene.ray_intersect(ray)
+    vec = lambda x, k: np.stack([np.array(x[i], dtype=np.float64) for i in range(k)], axis=1)  # noqa: E731
+    return (np.array(si.is_valid()), np.array(si.t, dtype=np.float64), vec(si.n, 3),
+            vec(si.p, 3), vec(si.uv, 2))
+
+
+def load_in_subprocess(load: str, variant: str = "scalar_rgb") -> str:
+    """Run `load` (Python that loads something) in a fresh interpreter; its
+    stdout ends with ALIVE if the process survived, and holds LOADED or
+    ERROR: <message>. A crash fails the calling test, not the run."""
+    r = run_python(textwrap.dedent(f"""
+        import mitsuba as mi, vecsurf
+        mi.set_variant({variant!r})
+        try:
+            {load}
+            print('LOADED')
+        except Exception as e:
+            print('ERROR:', e)
+        print('ALIVE')
+    """))
+    assert r.returncode == 0, r.stderr
+    return r.stdout
 
 
 def sphere_hits(o, d, radius=1.0):

@@ -4,7 +4,6 @@ Derivatives are read back from compute_surface_interaction (dp_du, dp_dv, dn_du)
 at hits of rays aimed at known parameters, and compared with closed forms.
 """
 
-import textwrap
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from conftest import run_python
+from conftest import load_in_subprocess
 
 ALL_FLAGS = mi.RayFlags.All | mi.RayFlags.dNSdUV | mi.RayFlags.dNGdUV
 
@@ -119,20 +118,10 @@ def test_bad_input_clear_error(override, expected):
              "y": "(R + r*cos(v)) * sin(u)", "z": "r*sin(v)", "u_max": "2*pi",
              "v_max": "2*pi", "R": 1.0, "r": 0.35}
     shape.update(override)
-    r = run_python(textwrap.dedent(f"""
-        import mitsuba as mi, vecsurf
-        mi.set_variant('scalar_rgb')
-        try:
-            mi.load_dict({shape!r})
-            print('LOADED')
-        except Exception as e:
-            print('ERROR:', e)
-        print('ALIVE')
-    """))
-    assert r.returncode == 0, r.stderr
-    assert "ALIVE" in r.stdout and "LOADED" not in r.stdout
+    out = load_in_subprocess(f"mi.load_dict({shape!r})")
+    assert "ALIVE" in out and "LOADED" not in out
     for piece in expected:
-        assert piece in r.stdout, f"'{piece}' not in: {r.stdout}"
+        assert piece in out, f"'{piece}' not in: {out}"
 
 
 def test_missing_coordinate(variant_scalar):

@@ -11,16 +11,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from conftest import TORUS, SPHERE, mi_rays, random_rays, sphere_hits, torus_hits
-
-
-def trace(scene, o, d, maxt=None):
-    ray = mi_rays(o, d)
-    if maxt is not None:
-        ray.maxt = mi.Float(maxt.astype(np.float32))
-    si = scene.ray_intersect(ray)
-    return (np.array(si.is_valid()), np.array(si.t, dtype=np.float64),
-            np.stack([np.array(si.n[i], dtype=np.float64) for i in range(3)], axis=1), si)
+from conftest import TORUS, SPHERE, mi_rays, random_rays, sphere_hits, torus_hits, trace
 
 
 @pytest.mark.parametrize("scale, offset", [(1e-3, 0.0), (1.0, 0.0), (1e3, 0.0), (1.0, 1e4)],
@@ -34,7 +25,7 @@ def test_torus_at_any_scale(variant_llvm, scale, offset):
     lo = np.array([-1.35, -1.35, -0.35]) * scale + [offset, 0, 0]
     hi = np.array([1.35, 1.35, 0.35]) * scale + [offset, 0, 0]
     o, d = random_rays(20_000, lo, hi, rng)
-    valid, t, n, _ = trace(scene, o, d)
+    valid, t, n, _, _ = trace(scene, o, d)
     o_obj = (o.astype(np.float64) - [offset, 0, 0]) / scale
     hit, tt, tn = torus_hits(o_obj, d.astype(np.float64))
     tt = tt * scale
@@ -89,7 +80,7 @@ def test_rays_from_inside_a_closed_surface(variant_llvm):
     o = rng.uniform(-0.5, 0.5, (n, 3)).astype(np.float32)
     d = rng.normal(size=(n, 3))
     d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-    valid, t, nrm, si = trace(scene, o, d)
+    valid, t, nrm, _, _ = trace(scene, o, d)
     assert valid.all()
     o64, d64 = o.astype(np.float64), d.astype(np.float64)
     b = np.sum(o64 * d64, axis=1)
@@ -127,12 +118,12 @@ def test_axis_parallel_rays_and_maxt(variant_llvm):
     o = np.array(o, np.float32)
     d = np.array(d, np.float32)
     t_true = np.array(t_true)
-    valid, t, _, _ = trace(scene, o, d)
+    valid, t, _, _, _ = trace(scene, o, d)
     assert valid.all()
     assert np.abs(t - t_true).max() <= 1e-5 * 3
     # maxt just before the surface: no hit; just after: the hit
-    before, _, _, _ = trace(scene, o, d, maxt=t_true * (1 - 1e-4))
-    after, t2, _, _ = trace(scene, o, d, maxt=t_true * (1 + 1e-4))
+    before, _, _, _, _ = trace(scene, o, d, maxt=t_true * (1 - 1e-4))
+    after, t2, _, _, _ = trace(scene, o, d, maxt=t_true * (1 + 1e-4))
     assert not before.any()
     assert after.all() and np.abs(t2 - t_true).max() <= 1e-5 * 3
 
@@ -187,8 +178,8 @@ def test_self_intersecting_surface_nearest_hit(variant_llvm):
                                                    chord_error=1e-5 * diag)})
     rng = np.random.default_rng(15)
     o, d = random_rays(30_000, lo, hi, rng)
-    va, ta, na, _ = trace(vec, o, d)
-    vb, tb, nb, _ = trace(ref, o, d)
+    va, ta, na, _, _ = trace(vec, o, d)
+    vb, tb, nb, _, _ = trace(ref, o, d)
     cos = np.abs(np.sum(d * nb, axis=1))
     must = vb & (cos >= 1e-2)
     assert must.mean() > 0.3

@@ -12,23 +12,13 @@ import drjit as dr
 import mitsuba as mi
 
 from conftest import (SPHERE, TORUS, angle_between, mi_rays, random_rays, sphere_hits,
-                      torus_distance, torus_hits)
+                      torus_distance, torus_hits, trace)
 
 N_RAYS = 100_000
 COS_MIN = 1e-3
 MISS_DIST = 1e-4
 T_REL = 1e-5
 N_ANGLE = 1e-4
-
-
-def trace(scene, o, d):
-    si = scene.ray_intersect(mi_rays(o, d))
-    valid = np.array(si.is_valid())
-    t = np.array(si.t, dtype=np.float64)
-    n = np.stack([np.array(si.n[i], dtype=np.float64) for i in range(3)], axis=1)
-    p = np.stack([np.array(si.p[i], dtype=np.float64) for i in range(3)], axis=1)
-    uv = np.stack([np.array(si.uv[i], dtype=np.float64) for i in range(2)], axis=1)
-    return valid, t, n, p, uv
 
 
 def check_against_truth(valid, t, n, truth_hit, truth_t, truth_n, d, dist_of_hit):

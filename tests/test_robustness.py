@@ -2,10 +2,8 @@
 surfaces (hypothesis), and bad input through XML, dicts and the command line.
 The numbers asserted here are listed in docs/robustness.md."""
 
-import math
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -13,19 +11,9 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import mitsuba as mi
 
-from conftest import SPHERE, TORUS, angle_between, mi_rays, run_python
+from conftest import SPHERE, TORUS, angle_between, load_in_subprocess, random_rays, trace
 
 BOUNDARY = 1e-5  # hit/miss decided right for rays passing farther than this
-
-
-def trace(scene, o, d):
-    si = scene.ray_intersect(mi_rays(np.asarray(o, np.float32), np.asarray(d, np.float32)))
-    valid = np.array(si.is_valid())
-    t = np.array(si.t, dtype=np.float64)
-    n = np.stack([np.array(si.n[i], dtype=np.float64) for i in range(3)], axis=1)
-    p = np.stack([np.array(si.p[i], dtype=np.float64) for i in range(3)], axis=1)
-    uv = np.stack([np.array(si.uv[i], dtype=np.float64) for i in range(2)], axis=1)
-    return valid, t, n, p, uv
 
 
 @pytest.mark.parametrize("alpha", [1e-2, 1e-3, 1e-4, 1e-5, 1e-6])
@@ -167,7 +155,6 @@ def test_random_surfaces(variant_llvm, terms, angle, scale, seed):
     s = scene.shapes()[0]
     lo, hi = np.array(s.bbox().min), np.array(s.bbox().max)
     rng = np.random.default_rng(seed)
-    from conftest import random_rays
     o, d = random_rays(2000, lo, hi, rng)
     valid, t, nrm, p, uv = trace(scene, o, d)
     assert np.isfinite(t[valid]).all() and np.isfinite(nrm[valid]).all()
@@ -228,19 +215,9 @@ def test_bad_input_from_xml_and_command_line(tmp_path, override, expected):
     props = dict(GOOD, **override)
     xml = tmp_path / "bad.xml"
     xml.write_text(xml_of(props))
-    r = run_python(textwrap.dedent(f"""
-        import mitsuba as mi, vecsurf
-        mi.set_variant('llvm_ad_rgb')
-        try:
-            mi.load_file({str(xml)!r})
-            print('LOADED')
-        except Exception as e:
-            print('ERROR:', e)
-        print('ALIVE')
-    """))
-    assert r.returncode == 0, r.stderr
-    assert "ALIVE" in r.stdout and "LOADED" not in r.stdout
-    assert expected in r.stdout, r.stdout
+    out = load_in_subprocess(f"mi.load_file({str(xml)!r})", "llvm_ad_rgb")
+    assert "ALIVE" in out and "LOADED" not in out
+    assert expected in out, out
     cli = subprocess.run([sys.executable, "-m", "vecsurf", "render", str(xml), "-o",
                           str(tmp_path / "o.exr")], capture_output=True, text=True, timeout=300)
     assert cli.returncode == 2
