@@ -222,3 +222,62 @@ def test_bad_input_from_xml_and_command_line(tmp_path, override, expected):
                           str(tmp_path / "o.exr")], capture_output=True, text=True, timeout=300)
     assert cli.returncode == 2
     assert expected in cli.stderr, cli.stderr
+
+
+@pytest.mark.parametrize("slope", [0.5, 0.05])
+def test_surface_crossing_itself_at_a_shallow_angle(variant_llvm, slope):
+    """(sin u, s sin u cos u, v): a figure-eight extruded along z, whose two
+    sheets cross along the z axis at an angle of 2 atan(s) (5.7 degrees for
+    s = 0.05). Rays coming down from +y must return the nearer sheet."""
+    shape = {"type": "vectorsurface", "x": "sin(u)", "y": "s*sin(u)*cos(u)", "z": "v",
+             "u_max": "2*pi", "v_min": -1.0, "v_max": 1.0, "s": slope}
+    scene = mi.load_dict({"type": "scene", "s": shape})
+    rng = np.random.default_rng(24)
+    n = 4000
+    x = rng.uniform(-0.6, 0.6, n)
+    x = np.where(np.abs(x) < 1e-4, 1e-4, x)
+    o = np.stack([x, 2 * np.ones(n), rng.uniform(-0.5, 0.5, n)], axis=1)
+    d = np.tile([0.0, -1, 0], (n, 1))
+    valid, t, nrm, p, _ = trace(scene, o, d)
+    assert valid.all()
+    x32 = o.astype(np.float32)[:, 0].astype(np.float64)
+    y_near = slope * np.abs(x32) * np.sqrt(1 - x32**2)  # the upper of the two sheets
+    assert np.abs(t - (2 - y_near)).max() <= 1e-5 * 2
+
+
+def test_moebius_edge(variant_llvm):
+    """Rays aimed at the Moebius strip's edge (v = +-0.6, where the surface ends)
+    from both sides: hits inside the edge, misses outside it, against a fine
+    mesh of the strip."""
+    strip = {"type": "vectorsurface", "x": "(1 + 0.5*v*cos(u/2))*cos(u)",
+             "y": "(1 + 0.5*v*cos(u/2))*sin(u)", "z": "0.5*v*sin(u/2)",
+             "u_max": "2*pi", "v_min": -0.6, "v_max": 0.6}
+    vec = mi.load_dict({"type": "scene", "s": strip})
+    ref = mi.load_dict({"type": "scene", "s": dict(strip, type="vectormesh", u_res=2000,
+                                                   v_res=60)})
+    rng = np.random.default_rng(25)
+    n = 6000
+    u = rng.uniform(0, 2 * np.pi, n)
+    v = np.where(rng.random(n) < 0.5, 1, -1) * 0.6 * (1 + rng.uniform(-0.02, 0.02, n))
+    P = np.stack([(1 + 0.5 * v * np.cos(u / 2)) * np.cos(u), (1 + 0.5 * v * np.cos(u / 2)) * np.sin(u),
+                  0.5 * v * np.sin(u / 2)], axis=1)
+    # the normal direction of the strip there, from the formula's derivatives
+    du = np.stack([-(1 + 0.5 * v * np.cos(u / 2)) * np.sin(u) - 0.25 * v * np.sin(u / 2) * np.cos(u),
+                   (1 + 0.5 * v * np.cos(u / 2)) * np.cos(u) - 0.25 * v * np.sin(u / 2) * np.sin(u),
+                   0.25 * v * np.cos(u / 2)], axis=1)
+    dv = np.stack([0.5 * np.cos(u / 2) * np.cos(u), 0.5 * np.cos(u / 2) * np.sin(u),
+                   0.5 * np.sin(u / 2)], axis=1)
+    N = np.cross(du, dv)
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    sign = np.where(rng.random(n) < 0.5, 1.0, -1.0)[:, None]
+    o = P + 2 * sign * N
+    d = -sign * N
+    va, ta, na, pa, _ = trace(vec, o, d)
+    vb, tb, nb, pb, _ = trace(ref, o, d)
+    inside = np.abs(v) < 0.6 * (1 - 2e-3)
+    outside = np.abs(v) > 0.6 * (1 + 2e-3)
+    # well inside the edge both hit at the same point; beyond it, neither does
+    assert va[inside].all() and vb[inside].all()
+    assert np.abs(ta - tb)[inside].max() <= 1e-3
+    assert not va[outside & ~vb].any(), "rays beyond the edge hit the vector strip"
+    assert np.isfinite(na[va]).all()
