@@ -24,7 +24,10 @@ namespace vecsurf {
 // Build with -DVECSURF_COUNTERS to count the work of the iteration (see
 // docs/performance.md); str(shape) then prints the counts.
 #if defined(VECSURF_COUNTERS)
-struct Counters { uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fail_evals = 0, fails = 0, packets = 0, lanes = 0, beyond = 0, outside = 0; };
+struct Counters {
+    uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fails = 0, packets = 0,
+             lanes = 0, beyond = 0, outside = 0;
+};
 inline Counters counters;
 #define VECSURF_COUNT(x) (++counters.x)
 #else

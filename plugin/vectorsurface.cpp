@@ -545,10 +545,9 @@ private:
             std::vector<J> regs(m_surface.program.size());
             vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, u, v, regs.data(), out);
         } else {
-            thread_local std::vector<J> regs;
+            thread_local std::vector<J> regs;  // no allocation per interaction
             if (regs.size() < m_surface.program.size()) regs.resize(m_surface.program.size());
-            Float uw = (Float) m_surface.wrap_u_value(u), vw = (Float) m_surface.wrap_v_value(v);
-            vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, uw, vw, regs.data(), out);
+            vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, u, v, regs.data(), out);
         }
         const AffineTransform4f &M = m_to_world.value();
         WorldJets w;
