@@ -97,6 +97,7 @@ struct Piece {
     Vec3f n0;                   ///< mean unit normal (zero if undefined)
     float sin_spread;           ///< sine of the widest angle between a normal and n0
     bool singular;              ///< holds samples where F_u x F_v = 0 (a pole, an apex)
+    float kappa;                ///< rough bound on its curvature: normal turn / half size
     float h0, h1;               ///< n0 . F over the piece, padded
     Boxf aabb;                  ///< bounds of the piece, padded
 };
@@ -785,6 +786,8 @@ private:
         // Between samples the normal turns by at most about one grid step more
         double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_normal_step;
         pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? round_up(std::sin(widest)) : 1.f;
+        double half = 0.5 * norm(hi - lo);
+        pc.kappa = half > 0 ? round_up((widest + m_normal_step) / half) : 0.f;
         return pc;
     }
 

@@ -99,11 +99,12 @@ public:
                the cone of tangency need more seeds. */
             bool single = std::abs(dot(ray.d, pc.n0)) > (double) pc.sin_spread * len_d;
             int patience = single ? 2 : 4;
-            Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience);
+            Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience,
+                               single);
             if (st == Status::Diverged || (st == Status::Elsewhere && !single)) {
-                st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h, patience);
+                st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h, patience, single);
                 if (st == Status::Diverged || (st == Status::Elsewhere && !single))
-                    st = newton(ray, f, pc, model.seed(ray, pc, pb), box, h, patience);
+                    st = newton(ray, f, pc, model.seed(ray, pc, pb), box, h, patience, single);
             }
             if (st != Status::Hit && !single && pc.singular) {
                 // A grazing ray that none of the seeds on it reached, on a piece
@@ -248,8 +249,10 @@ private:
     /// Newton from one seed. Hit: a root in the domain and in [0, maxt];
     /// Elsewhere: a root, but outside them; Diverged: no root from this seed.
     /// `patience`: how many steps in a row may fail to lower the residual.
+    /// `unique`: the ray crosses the piece at most once, so a root predicted
+    /// to lie outside [0, maxt] or the domain settles the run early.
     Status newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
-                  const Box &box, Hit &out, int patience) const {
+                  const Box &box, Hit &out, int patience, bool unique = false) const {
         VECSURF_COUNT(newton);
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
@@ -291,6 +294,22 @@ private:
                 sp.p = sp.p + sp.fu * du + sp.fv * dv;
                 converged = true;
                 break;
+            }
+            if (unique && nu == u + du && nv == v + dv) {
+                /* Where the root will be: after this step Newton's error is at
+                   most about kappa step^2 (kappa bounds the piece's curvature;
+                   a factor 16 for safety). A root that is surely behind the
+                   origin (a ray spawned from the surface), beyond maxt, or
+                   outside the domain needs no more steps. */
+                double err = 16.0 * (double) pc.kappa * step * step + 1e-7 * m_tree.scale;
+                Vec3 p1 = sp.p + sp.fu * du + sp.fv * dv;
+                double dd = dot(r.d, r.d), t1 = dot(p1 - r.o, r.d) / dd,
+                       tol = err / std::sqrt(dd);
+                if (err < 0.5 * step &&
+                    (t1 < -tol || t1 > r.maxt + tol || !box.expanded(err).contains(p1))) {
+                    VECSURF_COUNT(beyond);
+                    return Status::Elsewhere;
+                }
             }
             if (nu == u && nv == v) break;  // pinned at the border, no progress
             u = nu;

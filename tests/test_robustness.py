@@ -278,6 +278,6 @@ def test_moebius_edge(variant_llvm):
     outside = np.abs(v) > 0.6 * (1 + 2e-3)
     # well inside the edge both hit at the same point; beyond it, neither does
     assert va[inside].all() and vb[inside].all()
-    assert np.abs(ta - tb)[inside].max() <= 1e-3
+    assert np.abs(ta[inside] - tb[inside]).max() <= 1e-3
     assert not va[outside & ~vb].any(), "rays beyond the edge hit the vector strip"
     assert np.isfinite(na[va]).all()
