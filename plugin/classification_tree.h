@@ -340,9 +340,10 @@ private:
         std::atomic<uint64_t> bad_at{ 0 };
         parallel_for(m_nu, [&](uint32_t kb, uint32_t ke) {
             std::vector<Surface::ScalarJet> regs(m_s.program.size());
-            for (uint32_t k = kb; k < ke; ++k)
+            for (uint32_t k = kb; k < ke; ++k) {
+                m_s.begin_row(u_of(k), regs.data());
                 for (uint32_t l = 0; l < m_nv; ++l) {
-                    SurfacePoint sp = m_s.eval(u_of(k), v_of(l), regs.data());
+                    SurfacePoint sp = m_s.eval_in_row(u_of(k), v_of(l), regs.data());
                     size_t i = (size_t) k * m_nv + l;
                     Vec3 q = sp.p - m_origin;
                     Vec3 nn = cross(sp.fu, sp.fv);
@@ -360,6 +361,7 @@ private:
                         m_nrm[3 * i + a] = (float) (nn[a] * s);
                     }
                 }
+            }
         });
         if (bad) {
             uint64_t i = bad_at;

@@ -59,8 +59,27 @@ constexpr size_t MaxInstructions = 1024;
 struct Program {
     std::vector<Instr> code;
     std::array<uint32_t, 3> out{ { 0, 0, 0 } };
+    /// Per instruction: does it depend on v? (The sampling evaluates the rest
+    /// once per row of constant u.)
+    std::vector<uint8_t> uses_v;
     size_t size() const { return code.size(); }
+
+    void mark_dependencies() {
+        uses_v.assign(code.size(), 0);
+        for (size_t i = 0; i < code.size(); ++i) {
+            const Instr &in = code[i];
+            bool binary = in.op == Op::Add || in.op == Op::Sub || in.op == Op::Mul ||
+                          in.op == Op::Div || in.op == Op::Pow || in.op == Op::Atan2 ||
+                          in.op == Op::Min || in.op == Op::Max;
+            bool leaf = in.op == Op::Const || in.op == Op::U || in.op == Op::V;
+            uses_v[i] = in.op == Op::V ||
+                        (!leaf && (uses_v[in.a] || (binary && uses_v[in.b])));
+        }
+    }
 };
+
+/// Which instructions evaluate() runs.
+enum class Pass { All, WithoutV, WithV };
 
 // -----------------------------------------------------------------------
 //  Parser: recursive descent, building hash-consed, constant-folded nodes
@@ -459,12 +478,16 @@ template <typename T> T pow_int(const T &x, int k) {
 
 /// Evaluate the program over jets at (u, v); writes the three outputs.
 /// `regs` has room for program.size() jets (caller provides, no allocation).
+/// With Pass::WithoutV only the instructions that do not depend on v run (once
+/// per row of constant u), with Pass::WithV the others (regs keep the first).
 template <int Order, typename M, typename T>
 void evaluate(const Program &program, const T &u, const T &v,
-              Jet<T, Order, M> *regs, Jet<T, Order, M> out[3]) {
+              Jet<T, Order, M> *regs, Jet<T, Order, M> out[3], Pass pass = Pass::All) {
     using J = Jet<T, Order, M>;
     const T zero(0.0), one(1.0), two(2.0);
     for (size_t i = 0; i < program.code.size(); ++i) {
+        if (pass != Pass::All && (program.uses_v[i] != 0) != (pass == Pass::WithV))
+            continue;
         const Instr &in = program.code[i];
         const J &a = regs[in.a], &b = regs[in.b];
         J &r = regs[i];

@@ -99,10 +99,30 @@ struct Surface {
         return eval(u, v, regs.data());
     }
 
+    /// Rows of constant u: begin_row(u) once, then eval_in_row(v) for each v
+    /// (the parts of F that do not depend on v are computed once).
+    /// (A program without mark_dependencies() is evaluated whole each time.)
+    void begin_row(double u, ScalarJet *regs) const {
+        if (program.uses_v.size() != program.size()) return;
+        ScalarJet out[3];
+        evaluate<1, ScalarMath>(program, wrap_u_value(u), 0.0, regs, out, Pass::WithoutV);
+    }
+    SurfacePoint eval_in_row(double u, double v, ScalarJet *regs) const {
+        if (program.uses_v.size() != program.size()) return eval(u, v, regs);
+        ScalarJet out[3];
+        evaluate<1, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs, out,
+                                Pass::WithV);
+        return to_world_point(out);
+    }
+
     /// The same, with registers supplied by the caller.
     SurfacePoint eval(double u, double v, ScalarJet *regs) const {
         ScalarJet out[3];
         eval_object(u, v, regs, out);
+        return to_world_point(out);
+    }
+
+    SurfacePoint to_world_point(const ScalarJet out[3]) const {
         SurfacePoint s;
         for (int i = 0; i < 3; ++i) {
             const double *m = to_world[i];

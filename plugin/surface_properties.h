@@ -102,6 +102,7 @@ inline vecsurf::Surface read_surface(const Properties &props, const char *ClassN
     }
     s.program = parser.program();
     vecsurf::Parser::pair_sincos(s.program);
+    s.program.mark_dependencies();
     return s;
 }
 
