@@ -354,7 +354,7 @@ private:
                     }
                     // A singular sample (F_u x F_v vanishes against |F_u| |F_v|, as
                     // at a pole) keeps a zero normal: no direction to judge by
-                    bool singular = !(len > 1e-6 * norm(sp.fu) * norm(sp.fv)) || len == 0;
+                    bool singular = is_singular(sp.fu, sp.fv);
                     double s = (!singular && std::isfinite(len)) ? 1.0 / len : 0.0;
                     for (int a = 0; a < 3; ++a) {
                         m_pos[3 * i + a] = (float) q[a];

@@ -51,6 +51,16 @@ inline Vec3 cross(const Vec3 &a, const Vec3 &b) {
 }
 inline double norm(const Vec3 &a) { return std::sqrt(dot(a, a)); }
 
+/// F_u x F_v counts as vanishing (a pole, an apex) below this fraction of
+/// |F_u| |F_v|; the normal is then taken this fraction of the ranges inside.
+constexpr double SingularRatio = 1e-6;
+constexpr double SingularNudge = 1e-6;
+
+inline bool is_singular(const Vec3 &fu, const Vec3 &fv) {
+    double len = norm(cross(fu, fv));
+    return !(len > SingularRatio * norm(fu) * norm(fv)) || len == 0;
+}
+
 /// F and its first derivatives at one parameter point, in world space.
 struct SurfacePoint {
     Vec3 p, fu, fv;
@@ -158,15 +168,33 @@ struct Surface {
         wrap_v = gap_v <= 1e-9 * diag;
     }
 
+    /// Bounds of F on a G x G grid over the ranges; false if F is not finite
+    /// somewhere on it.
+    bool grid_bounds(int G, Vec3 &lo, Vec3 &hi) const {
+        lo = Vec3(1e300, 1e300, 1e300);
+        hi = Vec3(-1e300, -1e300, -1e300);
+        for (int i = 0; i < G; ++i)
+            for (int j = 0; j < G; ++j) {
+                Vec3 p = eval(u_min + (u_max - u_min) * i / (G - 1),
+                              v_min + (v_max - v_min) * j / (G - 1)).p;
+                if (!std::isfinite(p.x + p.y + p.z)) return false;
+                for (int a = 0; a < 3; ++a) {
+                    lo[a] = std::min(lo[a], p[a]);
+                    hi[a] = std::max(hi[a], p[a]);
+                }
+            }
+        return true;
+    }
+
     /// Unit normal F_u x F_v; where it vanishes (a pole, an apex) the normal a
     /// hair inside the parameter domain, as vectorsurface's interaction does.
     Vec3 normal(double u, double v) const {
         SurfacePoint s = eval(u, v);
         Vec3 n = cross(s.fu, s.fv);
         double len = norm(n);
-        if (!(len > 1e-6 * norm(s.fu) * norm(s.fv)) || len == 0) {
+        if (is_singular(s.fu, s.fv)) {
             double cu = 0.5 * (u_min + u_max), cv = 0.5 * (v_min + v_max);
-            double eu = 1e-6 * (u_max - u_min), ev = 1e-6 * (v_max - v_min);
+            double eu = SingularNudge * (u_max - u_min), ev = SingularNudge * (v_max - v_min);
             SurfacePoint t = eval(u + (u < cu ? eu : -eu), v + (v < cv ? ev : -ev));
             n = cross(t.fu, t.fv);
             len = norm(n);

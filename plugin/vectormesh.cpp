@@ -104,24 +104,20 @@ public:
             nv = (double) vres;
         } else {
             const int G = 65;
+            vecsurf::Vec3 lo, hi;
+            if (!s.grid_bounds(G, lo, hi))
+                Throw("vectormesh: the surface is not finite everywhere on its parameter "
+                      "ranges: an expression is undefined there. Restrict "
+                      "u_min/u_max/v_min/v_max");
             double muu = 0, muv = 0, mvv = 0;
-            vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
             for (int i = 0; i < G; ++i)
                 for (int j = 0; j < G; ++j) {
                     vecsurf::SurfacePoint2 p =
                         s.eval2(s.u_min + (s.u_max - s.u_min) * i / (G - 1),
                                 s.v_min + (s.v_max - s.v_min) * j / (G - 1));
-                    if (!std::isfinite(p.p.x + p.p.y + p.p.z))
-                        Throw("vectormesh: the surface is not finite everywhere on its "
-                              "parameter ranges: an expression is undefined there. Restrict "
-                              "u_min/u_max/v_min/v_max");
                     muu = std::max(muu, vecsurf::norm(p.fuu));
                     muv = std::max(muv, vecsurf::norm(p.fuv));
                     mvv = std::max(mvv, vecsurf::norm(p.fvv));
-                    for (int a = 0; a < 3; ++a) {
-                        lo[a] = std::min(lo[a], p.p[a]);
-                        hi[a] = std::max(hi[a], p.p[a]);
-                    }
                 }
             double eps = props.get<double>("chord_error", 1e-3 * vecsurf::norm(hi - lo));
             if (!(eps > 0) || !std::isfinite(eps))

@@ -242,23 +242,12 @@ public:
     }
 
     double bbox_diagonal_estimate() const {
-        const int G = 65;
-        vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
-        for (int i = 0; i < G; ++i)
-            for (int j = 0; j < G; ++j) {
-                vecsurf::Vec3 p = m_surface.eval(
-                    m_surface.u_min + (m_surface.u_max - m_surface.u_min) * i / (G - 1),
-                    m_surface.v_min + (m_surface.v_max - m_surface.v_min) * j / (G - 1)).p;
-                if (!std::isfinite(p.x + p.y + p.z))
-                    throw vecsurf::TreeError(
-                        "the surface is not finite everywhere on its parameter ranges: an "
-                        "expression is undefined there (sqrt or log of a negative value, "
-                        "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
-                for (int a = 0; a < 3; ++a) {
-                    lo[a] = std::min(lo[a], p[a]);
-                    hi[a] = std::max(hi[a], p[a]);
-                }
-            }
+        vecsurf::Vec3 lo, hi;
+        if (!m_surface.grid_bounds(65, lo, hi))
+            throw vecsurf::TreeError(
+                "the surface is not finite everywhere on its parameter ranges: an "
+                "expression is undefined there (sqrt or log of a negative value, "
+                "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
         double d = vecsurf::norm(hi - lo);
         if (!(d > 0) || !std::isfinite(d))
             throw vecsurf::TreeError("the bounding box of the surface is degenerate or infinite");
@@ -294,9 +283,7 @@ public:
                 vecsurf::SurfacePoint s = m_surface.eval(
                     m_surface.u_min + (m_surface.u_max - m_surface.u_min) * i / (G - 1),
                     m_surface.v_min + (m_surface.v_max - m_surface.v_min) * j / (G - 1));
-                double n = vecsurf::norm(vecsurf::cross(s.fu, s.fv)),
-                       l = vecsurf::norm(s.fu) * vecsurf::norm(s.fv);
-                if (!(n > 1e-6 * l) || l == 0) return true;
+                if (vecsurf::is_singular(s.fu, s.fv)) return true;
             }
         return false;
     }
@@ -430,8 +417,8 @@ public:
         Vector3f N = dr::cross(J.fu, J.fv);
         if (m_has_singular) {
             // Where F_u x F_v vanishes (a pole), take the normal a hair inside
-            Float eps_u = (ScalarFloat) (1e-6 * (m_surface.u_max - m_surface.u_min)),
-                  eps_v = (ScalarFloat) (1e-6 * (m_surface.v_max - m_surface.v_min));
+            Float eps_u = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.u_max - m_surface.u_min)),
+                  eps_v = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.v_max - m_surface.v_min));
             Float cu = (ScalarFloat) (0.5 * (m_surface.u_min + m_surface.u_max)),
                   cv = (ScalarFloat) (0.5 * (m_surface.v_min + m_surface.v_max));
             Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
@@ -439,7 +426,8 @@ public:
             WorldJets K = world_jets<1>(u2, v2);
             Vector3f N2 = dr::cross(K.fu, K.fv);
             Mask singular = dr::squared_norm(N) <=
-                            1e-12f * dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
+                            (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
+                                dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
             N = dr::select(singular, N2, N);
         }
         Float inv_len = dr::rcp(dr::norm(N));
