@@ -1,7 +1,8 @@
 /*
-    classification_tree.h -- the classification description of a surface
-    (Gusyatin and Semikin, 2008): sampling step, octree of domains, split by
-    extremum count, face-neighbour inclusion.
+    classification_tree.h -- the classification description of a figure of
+    one or more vector-defined surfaces (Gusyatin and Semikin, 2008): sampling
+    step, octree of domains, split by extremum count, face-neighbour inclusion.
+    A domain's L_surf lists the surfaces (and their parameter pieces) inside it.
 
     The result is kept in flat arrays (nodes, domains, pieces, piece indices)
     so that another implementation of the per-domain iteration (Dr.Jit, a
@@ -82,14 +83,16 @@ struct TreeParameters {
 /// box is implied: the root's, halved along the path (see child_box).
 struct Node {
     int32_t first_child = -1;  ///< 8 consecutive children, or -1 for a leaf
-    int32_t domain = -1;       ///< index into Tree::domains for leaves holding the surface
-    int32_t depth = 0;
+    int32_t domain = -1;       ///< first of the leaf's Tree::domains, if it holds the surface
+    uint16_t domain_count = 0; ///< how many (one per surface of its L_surf)
+    uint16_t depth = 0;
 };
 
 /// One connected piece of the surface inside a leaf: a parameter rectangle
 /// (unwrapped, so it may cross a seam), its linearization at the centre,
 /// and conservative bounds used to reject rays before iterating.
 struct Piece {
+    uint32_t surface;           ///< which surface of the figure
     double u0, u1, v0, v1;      ///< parameter rectangle of the piece
     double cu, cv;              ///< its centre, the first seed
     Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre
@@ -120,17 +123,21 @@ enum DomainFlags : uint8_t {
     AtMaxDepth = 4       ///< wanted to split, stopped by max_depth
 };
 
-/// A leaf domain whose L_surf is not empty: one Embree primitive.
+/// A leaf domain and one surface of its L_surf: one Embree primitive. A leaf
+/// holding pieces of several surfaces is several consecutive Domains (one per
+/// surface), so that a hit names its surface through its primitive.
 struct Domain {
     Box box;
     uint32_t node;
+    uint32_t surface;
     uint32_t piece_begin, piece_count;  ///< range of Tree::piece_index
     uint8_t flags;
 };
 
 struct TreeStats {
-    uint64_t samples = 0, samples_u = 0, samples_v = 0;
-    double dp = 0, du = 0, dv = 0, denominator = 0, min_distance = 0;
+    uint64_t samples = 0, samples_u = 0, samples_v = 0;  ///< u, v: of the first surface
+    uint64_t surfaces = 0;
+    double dp = 0, du = 0, dv = 0, denominator = 0, min_distance = 0;  ///< dp: the smallest
     int depth = 0;
     uint64_t nodes = 0, leaves = 0, surface_leaves = 0, neighbor_leaves = 0,
              max_depth_leaves = 0, pieces = 0;
@@ -186,8 +193,10 @@ struct TreeError : std::runtime_error {
 
 class TreeBuilder {
 public:
-    TreeBuilder(const Surface &surface, const TreeParameters &params)
-        : m_s(surface), m_p(params) { }
+    TreeBuilder(const std::vector<Surface> &surfaces, const TreeParameters &params)
+        : m_s(surfaces), m_p(params) {
+        if (m_s.empty()) throw TreeError("the figure has no surface");
+    }
 
     Tree build() {
         auto t0 = std::chrono::steady_clock::now();
@@ -204,6 +213,7 @@ public:
         make_pieces();              lap(4);
         if (m_p.neighbors)
             include_face_neighbours();
+        split_by_surface();
         release_samples();          lap(5);
         auto &st = m_tree.stats;
         st.nodes = m_tree.nodes.size();
@@ -215,6 +225,29 @@ public:
     }
 
 private:
+    /// The sample grid (10) of one surface of the figure: its samples are
+    /// numbered offset + k nv + l, k along u, l along v.
+    struct Grid {
+        uint32_t nu = 0, nv = 0;
+        double du = 0, dv = 0;
+        uint64_t offset = 0;
+        double u_of(const Surface &s, uint32_t k) const { return s.u_min + du * k; }
+        double v_of(const Surface &s, uint32_t l) const { return s.v_min + dv * l; }
+    };
+
+    /// Surface g of sample i, and its (k, l) on that surface's grid.
+    struct Where {
+        uint32_t g, k, l;
+    };
+    Where locate(uint64_t i) const {
+        uint32_t g = 0;
+        if (m_grid.size() > 1)
+            g = (uint32_t) (std::upper_bound(m_grid_end.begin(), m_grid_end.end(), i) -
+                            m_grid_end.begin());
+        uint64_t local = i - m_grid[g].offset;
+        return { g, (uint32_t) (local / m_grid[g].nv), (uint32_t) (local % m_grid[g].nv) };
+    }
+
     // ---------------------------------------------------------------
     //  Stage 1: the sampling step (8)
     // ---------------------------------------------------------------
@@ -222,36 +255,50 @@ private:
     /* dF = F_u du + F_v dv is a sum, so |dF| <= dp (|F_u| + |F_v|) whatever
        the angle between F_u and F_v: this bound is safe for either sign in
        (6)-(7). Its maximum over the parameter ranges is estimated on a dense
-       grid and enlarged by 10%. */
+       grid and enlarged by 10%. Each surface of a figure gets its own step
+       from its own maximum: (3) holds for each. */
     void sampling_step() {
-        const int G = 257;
-        double dmax = 0;
-        for (int i = 0; i < G; ++i)
-            for (int j = 0; j < G; ++j) {
-                double u = m_s.u_min + (m_s.u_max - m_s.u_min) * i / (G - 1),
-                       v = m_s.v_min + (m_s.v_max - m_s.v_min) * j / (G - 1);
-                SurfacePoint sp = m_s.eval(u, v);
-                double d = norm(sp.fu) + norm(sp.fv);
-                if (!std::isfinite(d) || !std::isfinite(sp.p.x) || !std::isfinite(sp.p.y) ||
-                    !std::isfinite(sp.p.z))
-                    throw TreeError(not_finite_message(u, v));
-                dmax = std::max(dmax, d);
-            }
-        if (!(dmax > 0))
-            throw TreeError("the surface does not depend on u or v (F_u = F_v = 0 "
-                            "everywhere): it is a single point, check x, y and z");
-        dmax *= 1.1;
+        const int G = m_s.size() > 1 ? 65 : 257;
+        std::vector<double> dmax(m_s.size(), 0.0);
+        for (size_t g = 0; g < m_s.size(); ++g) {
+            const Surface &s = m_s[g];
+            for (int i = 0; i < G; ++i)
+                for (int j = 0; j < G; ++j) {
+                    double u = s.u_min + (s.u_max - s.u_min) * i / (G - 1),
+                           v = s.v_min + (s.v_max - s.v_min) * j / (G - 1);
+                    SurfacePoint sp = s.eval(u, v);
+                    double d = norm(sp.fu) + norm(sp.fv);
+                    if (!std::isfinite(d) || !std::isfinite(sp.p.x) || !std::isfinite(sp.p.y) ||
+                        !std::isfinite(sp.p.z))
+                        throw TreeError(not_finite_message(g, u, v));
+                    dmax[g] = std::max(dmax[g], d);
+                }
+            if (!(dmax[g] > 0))
+                throw TreeError(std::string(m_s.size() > 1 ? "a surface of the figure (" +
+                                                                 std::to_string(g) + ")"
+                                                           : "the surface") +
+                                " does not depend on u or v (F_u = F_v = 0 everywhere): it "
+                                "is a single point, check x, y and z");
+            dmax[g] *= 1.1;
+        }
 
-        double dp, nu, nv, count;
+        m_grid.assign(m_s.size(), Grid());
+        double count = 0;
         auto grid = [&] {
-            dp = m_p.min_distance * m_p.gamma / dmax;
-            nu = std::ceil((m_s.u_max - m_s.u_min) / dp);
-            nv = std::ceil((m_s.v_max - m_s.v_min) / dp);
-            if (!m_s.wrap_u) nu += 1;
-            if (!m_s.wrap_v) nv += 1;
-            nu = std::max(nu, 3.0);
-            nv = std::max(nv, 3.0);
-            count = nu * nv;
+            count = 0;
+            for (size_t g = 0; g < m_s.size(); ++g) {
+                const Surface &s = m_s[g];
+                double dp = m_p.min_distance * m_p.gamma / dmax[g];
+                double nu = std::ceil((s.u_max - s.u_min) / dp),
+                       nv = std::ceil((s.v_max - s.v_min) / dp);
+                if (!s.wrap_u) nu += 1;
+                if (!s.wrap_v) nv += 1;
+                nu = std::max(nu, 3.0);
+                nv = std::max(nv, 3.0);
+                count += nu * nv;
+                m_grid[g].nu = nu < 4e9 ? (uint32_t) nu : 0;
+                m_grid[g].nv = nv < 4e9 ? (uint32_t) nv : 0;
+            }
         };
         grid();
         if (m_p.default_sample_budget > 0)
@@ -259,35 +306,48 @@ private:
                 m_p.min_distance *= std::sqrt(count / (double) m_p.default_sample_budget) * 1.001;
                 grid();
             }
+        double dp_min = m_p.min_distance * m_p.gamma / *std::max_element(dmax.begin(), dmax.end());
         if (count > (double) m_p.max_samples) {
             std::ostringstream oss;
-            oss << "the sampling step dp = " << dp << " from (8) needs "
-                << (uint64_t) nu << " x " << (uint64_t) nv << " = " << (uint64_t) count
-                << " samples, more than max_samples = " << m_p.max_samples
+            oss << "the sampling step dp = " << dp_min << " from (8) needs ";
+            if (m_s.size() == 1)
+                oss << m_grid[0].nu << " x " << m_grid[0].nv << " = ";
+            oss << (uint64_t) count << " samples, more than max_samples = " << m_p.max_samples
                 << ". Increase 'gamma' (now " << m_p.gamma << " rad) or 'min_distance' (now "
                 << m_p.min_distance << "), or raise 'max_samples'";
             throw TreeError(oss.str());
         }
-        m_nu = (uint32_t) nu;
-        m_nv = (uint32_t) nv;
-        m_du = (m_s.u_max - m_s.u_min) / (m_s.wrap_u ? m_nu : m_nu - 1);
-        m_dv = (m_s.v_max - m_s.v_min) / (m_s.wrap_v ? m_nv : m_nv - 1);
+        uint64_t offset = 0;
+        m_grid_end.clear();
+        for (size_t g = 0; g < m_s.size(); ++g) {
+            const Surface &s = m_s[g];
+            Grid &gr = m_grid[g];
+            gr.du = (s.u_max - s.u_min) / (s.wrap_u ? gr.nu : gr.nu - 1);
+            gr.dv = (s.v_max - s.v_min) / (s.wrap_v ? gr.nv : gr.nv - 1);
+            gr.offset = offset;
+            offset += (uint64_t) gr.nu * gr.nv;
+            m_grid_end.push_back(offset);
+        }
+        m_samples = offset;
 
         auto &st = m_tree.stats;
-        st.dp = dp;
-        st.du = m_du;
-        st.dv = m_dv;
-        st.denominator = dmax;
+        st.dp = dp_min;
+        st.du = m_grid[0].du;
+        st.dv = m_grid[0].dv;
+        st.denominator = dmax[0];
         st.min_distance = m_p.min_distance;
-        st.samples_u = m_nu;
-        st.samples_v = m_nv;
-        st.samples = (uint64_t) m_nu * m_nv;
+        st.samples_u = m_grid[0].nu;
+        st.samples_v = m_grid[0].nv;
+        st.samples = m_samples;
+        st.surfaces = m_s.size();
         m_tree.margin = m_p.min_distance * m_p.gamma;
     }
 
-    std::string not_finite_message(double u, double v) const {
+    std::string not_finite_message(size_t g, double u, double v) const {
         std::ostringstream oss;
-        oss << "the surface is not finite at u = " << u << ", v = " << v
+        oss << (m_s.size() > 1 ? "surface " + std::to_string(g) + " of the figure"
+                               : std::string("the surface"))
+            << " is not finite at u = " << u << ", v = " << v
             << ": an expression is undefined there (sqrt or log of a negative value, "
                "division by zero, ...). Restrict u_min/u_max/v_min/v_max to where x, y "
                "and z are defined";
@@ -300,9 +360,6 @@ private:
 
     /// Bound on how far the normal turns between two neighbouring samples
     double m_normal_step = 0;
-
-    double u_of(uint32_t k) const { return m_s.u_min + m_du * k; }
-    double v_of(uint32_t l) const { return m_s.v_min + m_dv * l; }
 
     int thread_count() const {
         int n = m_p.threads > 0 ? m_p.threads : (int) std::thread::hardware_concurrency();
@@ -329,22 +386,35 @@ private:
         for (auto &w : workers) w.join();
     }
 
+    /// All rows of all surfaces, as (surface, k) pairs for parallel_for.
+    std::vector<std::pair<uint32_t, uint32_t>> rows() const {
+        std::vector<std::pair<uint32_t, uint32_t>> r;
+        for (uint32_t g = 0; g < m_grid.size(); ++g)
+            for (uint32_t k = 0; k < m_grid[g].nu; ++k) r.push_back({ g, k });
+        return r;
+    }
+
     void evaluate_samples() {
-        size_t n = (size_t) m_nu * m_nv;
+        size_t n = (size_t) m_samples;
         m_pos.resize(3 * n);
         m_nrm.resize(3 * n);
         // Positions relative to a centre, in float: keeps precision far from the origin
-        SurfacePoint c = m_s.eval(0.5 * (m_s.u_min + m_s.u_max), 0.5 * (m_s.v_min + m_s.v_max));
-        m_origin = c.p;
+        const Surface &s0 = m_s[0];
+        m_origin = s0.eval(0.5 * (s0.u_min + s0.u_max), 0.5 * (s0.v_min + s0.v_max)).p;
         std::atomic<bool> bad{ false };
         std::atomic<uint64_t> bad_at{ 0 };
-        parallel_for(m_nu, [&](uint32_t kb, uint32_t ke) {
-            std::vector<Surface::ScalarJet> regs(m_s.program.size());
-            for (uint32_t k = kb; k < ke; ++k) {
-                m_s.begin_row(u_of(k), regs.data());
-                for (uint32_t l = 0; l < m_nv; ++l) {
-                    SurfacePoint sp = m_s.eval_in_row(u_of(k), v_of(l), regs.data());
-                    size_t i = (size_t) k * m_nv + l;
+        auto all_rows = rows();
+        parallel_for((uint32_t) all_rows.size(), [&](uint32_t rb, uint32_t re) {
+            std::vector<Surface::ScalarJet> regs;
+            for (uint32_t r = rb; r < re; ++r) {
+                auto [g, k] = all_rows[r];
+                const Surface &s = m_s[g];
+                const Grid &gr = m_grid[g];
+                regs.resize(std::max(regs.size(), s.program.size()));
+                s.begin_row(gr.u_of(s, k), regs.data());
+                for (uint32_t l = 0; l < gr.nv; ++l) {
+                    SurfacePoint sp = s.eval_in_row(gr.u_of(s, k), gr.v_of(s, l), regs.data());
+                    size_t i = (size_t) (gr.offset + (uint64_t) k * gr.nv + l);
                     Vec3 q = sp.p - m_origin;
                     Vec3 nn = cross(sp.fu, sp.fv);
                     double len = norm(nn);
@@ -355,37 +425,36 @@ private:
                     // A singular sample (F_u x F_v vanishes against |F_u| |F_v|, as
                     // at a pole) keeps a zero normal: no direction to judge by
                     bool singular = is_singular(sp.fu, sp.fv);
-                    double s = (!singular && std::isfinite(len)) ? 1.0 / len : 0.0;
+                    double sc = (!singular && std::isfinite(len)) ? 1.0 / len : 0.0;
                     for (int a = 0; a < 3; ++a) {
                         m_pos[3 * i + a] = (float) q[a];
-                        m_nrm[3 * i + a] = (float) (nn[a] * s);
+                        m_nrm[3 * i + a] = (float) (nn[a] * sc);
                     }
                 }
             }
         });
         if (bad) {
-            uint64_t i = bad_at;
-            throw TreeError(not_finite_message(u_of((uint32_t) (i / m_nv)),
-                                               v_of((uint32_t) (i % m_nv))));
+            Where w = locate(bad_at);
+            const Surface &s = m_s[w.g];
+            throw TreeError(not_finite_message(w.g, m_grid[w.g].u_of(s, w.k),
+                                               m_grid[w.g].v_of(s, w.l)));
         }
     }
 
-    // Neighbour (k + dk, l + dl) of a sample, with wrap-around; false if none.
-    bool neighbour(uint32_t k, uint32_t l, int dk, int dl, uint32_t &out) const {
+    // Neighbour (k + dk, l + dl) of a sample of surface g, with wrap-around;
+    // false if none (grids of different surfaces are not joined).
+    bool neighbour(uint32_t g, uint32_t k, uint32_t l, int dk, int dl, uint32_t &out) const {
+        const Grid &gr = m_grid[g];
         int64_t kk = (int64_t) k + dk, ll = (int64_t) l + dl;
-        if (kk >= 0 && kk < m_nu && ll >= 0 && ll < m_nv) {  // the common case
-            out = (uint32_t) (kk * m_nv + ll);
-            return true;
+        if (kk < 0 || kk >= gr.nu) {
+            if (!m_s[g].wrap_u) return false;
+            kk = (kk + gr.nu) % gr.nu;
         }
-        if (kk < 0 || kk >= m_nu) {
-            if (!m_s.wrap_u) return false;
-            kk = (kk + m_nu) % m_nu;
+        if (ll < 0 || ll >= gr.nv) {
+            if (!m_s[g].wrap_v) return false;
+            ll = (ll + gr.nv) % gr.nv;
         }
-        if (ll < 0 || ll >= m_nv) {
-            if (!m_s.wrap_v) return false;
-            ll = (ll + m_nv) % m_nv;
-        }
-        out = (uint32_t) (kk * m_nv + ll);
+        out = (uint32_t) (gr.offset + (uint64_t) kk * gr.nv + (uint64_t) ll);
         return true;
     }
 
@@ -399,20 +468,23 @@ private:
        counts, as one extremum. Extremum samples connected on the grid form
        one extremum; N_a is the number of distinct ones in a domain. */
     void count_extrema() {
-        size_t n = (size_t) m_nu * m_nv;
+        size_t n = (size_t) m_samples;
         m_flags.assign(n, 0);
         std::mutex lock;
         double min_cos = 1.0;
-        parallel_for(m_nu, [&](uint32_t kb, uint32_t ke) {
+        auto all_rows = rows();
+        parallel_for((uint32_t) all_rows.size(), [&](uint32_t rb, uint32_t re) {
             const int dk[4] = { 1, -1, 0, 0 }, dl[4] = { 0, 0, 1, -1 };
             double local_min_cos = 1.0;
-            for (uint32_t k = kb; k < ke; ++k)
-                for (uint32_t l = 0; l < m_nv; ++l) {
-                    size_t i = (size_t) k * m_nv + l;
+            for (uint32_t r = rb; r < re; ++r) {
+                auto [g, k] = all_rows[r];
+                const Grid &gr = m_grid[g];
+                for (uint32_t l = 0; l < gr.nv; ++l) {
+                    size_t i = (size_t) (gr.offset + (uint64_t) k * gr.nv + l);
                     const float *ni = &m_nrm[3 * i];
                     for (int q = 0; q < 3; q += 2) {  // (k + 1, l) and (k, l + 1)
                         uint32_t j;
-                        if (!neighbour(k, l, dk[q], dl[q], j)) continue;
+                        if (!neighbour(g, k, l, dk[q], dl[q], j)) continue;
                         const float *nj = &m_nrm[3 * (size_t) j];
                         float c = ni[0] * nj[0] + ni[1] * nj[1] + ni[2] * nj[2];
                         bool singular = (ni[0] == 0 && ni[1] == 0 && ni[2] == 0) ||
@@ -425,7 +497,7 @@ private:
                         bool ge = true, le = true, differs = false;
                         for (int q = 0; q < 4; ++q) {
                             uint32_t j;
-                            if (!neighbour(k, l, dk[q], dl[q], j)) continue;
+                            if (!neighbour(g, k, l, dk[q], dl[q], j)) continue;
                             float y = m_pos[3 * (size_t) j + a];
                             ge &= x >= y;
                             le &= x <= y;
@@ -436,6 +508,7 @@ private:
                     }
                     m_flags[i] = f;
                 }
+            }
             std::lock_guard<std::mutex> guard(lock);
             min_cos = std::min(min_cos, local_min_cos);
         });
@@ -454,11 +527,12 @@ private:
                 return x;
             };
             for (uint32_t a = 0; a < list.size(); ++a) {
-                uint32_t k = list[a] / m_nv, l = list[a] % m_nv;
+                Where w = locate(list[a]);
                 for (int dk = -1; dk <= 1; ++dk)
                     for (int dl = -1; dl <= 1; ++dl) {
                         uint32_t j;
-                        if ((dk == 0 && dl == 0) || !neighbour(k, l, dk, dl, j)) continue;
+                        if ((dk == 0 && dl == 0) || !neighbour(w.g, w.k, w.l, dk, dl, j))
+                            continue;
                         if (!(m_flags[j] & (1u << bit))) continue;
                         uint32_t b = (uint32_t) (std::lower_bound(list.begin(), list.end(), j) -
                                                  list.begin());
@@ -482,11 +556,17 @@ private:
         return { m_pos[3 * (size_t) i], m_pos[3 * (size_t) i + 1], m_pos[3 * (size_t) i + 2] };
     }
 
-    /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test).
+    /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test),
+    /// for each surface of its L_surf: at most one extremum per axis for each.
     bool wants_split(const uint32_t *idx, size_t count) const {
         bool seen[3] = { false, false, false };
         uint32_t first[3] = { 0, 0, 0 };
+        uint64_t surface_end = 0;  // samples come sorted, so by surface
         for (size_t s = 0; s < count; ++s) {
+            if (idx[s] >= surface_end) {
+                surface_end = m_grid_end[locate(idx[s]).g];
+                seen[0] = seen[1] = seen[2] = false;
+            }
             uint8_t flags = m_flags[idx[s]];
             if (!flags) continue;  // most samples are no extremum
             for (int bit = 0; bit < 6; ++bit) {
@@ -519,7 +599,7 @@ private:
     // ---------------------------------------------------------------
 
     void build_octree() {
-        size_t n = (size_t) m_nu * m_nv;
+        size_t n = (size_t) m_samples;
         Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
         for (size_t i = 0; i < n; ++i)
             for (int a = 0; a < 3; ++a) {
@@ -541,7 +621,7 @@ private:
         m_sample_begin.clear();
 
         m_tree.root = root;
-        m_tree.nodes.push_back(Node{ -1, -1, 0 });
+        m_tree.nodes.push_back(Node());
         m_node_box.assign(1, root);
 
         /* Level by level: the tasks of one level (criterion, partition of
@@ -580,7 +660,7 @@ private:
             for (const Task &task : level) {
                 const Node node = m_tree.nodes[task.node];
                 const Box node_box = m_node_box[task.node];
-                st.depth = std::max(st.depth, node.depth);
+                st.depth = std::max(st.depth, (int) node.depth);
                 if (task.end == task.begin) {
                     ++st.leaves;
                     continue;
@@ -591,6 +671,7 @@ private:
                     Domain d;
                     d.box = node_box;
                     d.node = task.node;
+                    d.surface = 0;
                     d.piece_begin = d.piece_count = 0;
                     d.flags = HoldsSamples | (task.split ? AtMaxDepth : 0);
                     if (task.split) ++st.max_depth_leaves;
@@ -602,7 +683,9 @@ private:
                 int32_t first = (int32_t) m_tree.nodes.size();
                 m_tree.nodes[task.node].first_child = first;
                 for (int b = 0; b < 8; ++b) {
-                    m_tree.nodes.push_back(Node{ -1, -1, node.depth + 1 });
+                    Node child_node;
+                    child_node.depth = (uint16_t) (node.depth + 1);
+                    m_tree.nodes.push_back(child_node);
                     m_node_box.push_back(child_box(node_box, b));
                     Task child;
                     child.node = (uint32_t) (first + b);
@@ -640,7 +723,7 @@ private:
         // For every sample: its domain and its position in that domain's list
         // (m_tmp is free after the octree: reuse it)
         std::vector<uint32_t> &local = m_tmp;
-        std::vector<uint32_t> leaf_of((size_t) m_nu * m_nv);
+        std::vector<uint32_t> leaf_of((size_t) m_samples);
         parallel_for((uint32_t) D.size(), [&](uint32_t db, uint32_t de) {
             for (uint32_t d = db; d < de; ++d)
                 for (size_t s = m_sample_begin[d].first; s < m_sample_begin[d].second; ++s) {
@@ -663,10 +746,11 @@ private:
                 };
                 const int dk[4] = { 1, 0, 1, 1 }, dl[4] = { 0, 1, 1, -1 };
                 for (uint32_t s = 0; s < n; ++s) {
-                    uint32_t k = idx[s] / m_nv, l = idx[s] % m_nv;
+                    Where w = locate(idx[s]);
                     for (int q = 0; q < 4; ++q) {
                         uint32_t j;
-                        if (!neighbour(k, l, dk[q], dl[q], j) || leaf_of[j] != d) continue;
+                        if (!neighbour(w.g, w.k, w.l, dk[q], dl[q], j) || leaf_of[j] != d)
+                            continue;
                         parent[find(s)] = find(local[j]);
                     }
                 }
@@ -717,14 +801,19 @@ private:
         hi = best_hi;
     }
 
+    /// A piece from connected samples (all of one surface: grids of different
+    /// surfaces are not joined).
     Piece make_piece(const std::vector<uint32_t> &samples) const {
         std::vector<uint32_t> ks, ls;
         ks.reserve(samples.size());
         ls.reserve(samples.size());
         Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300), nsum;
+        const uint32_t g = locate(samples[0]).g;
+        const Surface &S = m_s[g];
+        const Grid &gr = m_grid[g];
         for (uint32_t i : samples) {
-            ks.push_back(i / m_nv);
-            ls.push_back(i % m_nv);
+            ks.push_back((uint32_t) ((i - gr.offset) / gr.nv));
+            ls.push_back((uint32_t) ((i - gr.offset) % gr.nv));
             Vec3 p = sample_pos(i);
             for (int a = 0; a < 3; ++a) {
                 lo[a] = std::min(lo[a], p[a]);
@@ -733,29 +822,30 @@ private:
             }
         }
         int64_t k0, k1, l0, l1;
-        ring_extent(ks, m_nu, m_s.wrap_u, k0, k1);
-        ring_extent(ls, m_nv, m_s.wrap_v, l0, l1);
+        ring_extent(ks, gr.nu, S.wrap_u, k0, k1);
+        ring_extent(ls, gr.nv, S.wrap_v, l0, l1);
 
         Piece pc;
+        pc.surface = g;
         // One grid step around the samples: the surface between them and the next
-        pc.u0 = m_s.u_min + m_du * (k0 - 1);
-        pc.u1 = m_s.u_min + m_du * (k1 + 1);
-        pc.v0 = m_s.v_min + m_dv * (l0 - 1);
-        pc.v1 = m_s.v_min + m_dv * (l1 + 1);
-        if (!m_s.wrap_u) { pc.u0 = std::max(pc.u0, m_s.u_min); pc.u1 = std::min(pc.u1, m_s.u_max); }
-        if (!m_s.wrap_v) { pc.v0 = std::max(pc.v0, m_s.v_min); pc.v1 = std::min(pc.v1, m_s.v_max); }
+        pc.u0 = S.u_min + gr.du * (k0 - 1);
+        pc.u1 = S.u_min + gr.du * (k1 + 1);
+        pc.v0 = S.v_min + gr.dv * (l0 - 1);
+        pc.v1 = S.v_min + gr.dv * (l1 + 1);
+        if (!S.wrap_u) { pc.u0 = std::max(pc.u0, S.u_min); pc.u1 = std::min(pc.u1, S.u_max); }
+        if (!S.wrap_v) { pc.v0 = std::max(pc.v0, S.v_min); pc.v1 = std::min(pc.v1, S.v_max); }
         pc.cu = 0.5 * (pc.u0 + pc.u1);
         pc.cv = 0.5 * (pc.v0 + pc.v1);
 
-        SurfacePoint c = m_s.eval(pc.cu, pc.cv);
+        SurfacePoint c = S.eval(pc.cu, pc.cv);
         pc.pc = c.p;
         pc.fu = c.fu;
         pc.fv = c.fv;
         // Second derivatives by central differences of the exact first ones
         // (a model for seeding only: the iteration itself uses the formula)
         double hu = 0.25 * (pc.u1 - pc.u0), hv = 0.25 * (pc.v1 - pc.v0);
-        SurfacePoint a = m_s.eval(pc.cu + hu, pc.cv), b = m_s.eval(pc.cu - hu, pc.cv);
-        SurfacePoint e = m_s.eval(pc.cu, pc.cv + hv), f = m_s.eval(pc.cu, pc.cv - hv);
+        SurfacePoint a = S.eval(pc.cu + hu, pc.cv), b = S.eval(pc.cu - hu, pc.cv);
+        SurfacePoint e = S.eval(pc.cu, pc.cv + hv), f = S.eval(pc.cu, pc.cv - hv);
         pc.fuu = Vec3f((a.fu - b.fu) * (0.5 / hu));
         pc.fvv = Vec3f((e.fv - f.fv) * (0.5 / hv));
         pc.fuv = Vec3f(((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5);
@@ -797,10 +887,13 @@ private:
     //  Stage 3: face-neighbour inclusion (the majorant approach)
     // ---------------------------------------------------------------
 
+    /* For every leaf in L^F, its face neighbours that do not hold F get F's
+       pieces, F being each surface of the figure in turn: a leaf that holds
+       samples of one patch still gets its neighbours' other patches. */
     void include_face_neighbours() {
         auto &T = m_tree;
         size_t original = T.domains.size();
-        std::vector<std::vector<uint32_t>> added;  // pieces for new domains
+        std::vector<std::vector<uint32_t>> extra(original);  // pieces offered, per domain
         std::vector<uint32_t> hits;
         double eps = 1e-9 * T.scale;
         for (size_t d = 0; d < original; ++d) {
@@ -818,35 +911,87 @@ private:
                     leaves_overlapping(face, 0, hits);
                     for (uint32_t node : hits) {
                         Node &nd = T.nodes[node];
-                        if (nd.domain >= 0 && (T.domains[nd.domain].flags & HoldsSamples))
-                            continue;  // already holds the surface
                         if (nd.domain < 0) {
                             nd.domain = (int32_t) T.domains.size();
                             Domain nd_dom;
                             nd_dom.box = m_node_box[node];
                             nd_dom.node = node;
+                            nd_dom.surface = 0;
                             nd_dom.piece_begin = nd_dom.piece_count = 0;
                             nd_dom.flags = AddedByNeighbor;
                             T.domains.push_back(nd_dom);
-                            added.emplace_back();
+                            extra.emplace_back();
                         }
-                        auto &list = added[nd.domain - original];
                         const Domain &src = T.domains[d];
+                        auto &list = extra[nd.domain];
                         for (uint32_t q = 0; q < src.piece_count; ++q)
                             list.push_back(T.piece_index[src.piece_begin + q]);
                     }
                 }
         }
-        for (size_t i = 0; i < added.size(); ++i) {
-            auto &list = added[i];
+        // Each domain: its own pieces, then the offered pieces of surfaces it lacks
+        std::vector<uint32_t> index;
+        std::vector<uint32_t> own_surfaces;
+        for (size_t d = 0; d < T.domains.size(); ++d) {
+            Domain &dom = T.domains[d];
+            size_t begin = index.size();
+            own_surfaces.clear();
+            for (uint32_t q = 0; q < dom.piece_count; ++q) {
+                uint32_t p = T.piece_index[dom.piece_begin + q];
+                index.push_back(p);
+                own_surfaces.push_back(T.pieces[p].surface);
+            }
+            auto &list = extra[d];
             std::sort(list.begin(), list.end());
             list.erase(std::unique(list.begin(), list.end()), list.end());
-            Domain &dom = T.domains[original + i];
-            dom.piece_begin = (uint32_t) T.piece_index.size();
-            dom.piece_count = (uint32_t) list.size();
-            T.piece_index.insert(T.piece_index.end(), list.begin(), list.end());
+            for (uint32_t p : list)
+                if (std::find(own_surfaces.begin(), own_surfaces.end(), T.pieces[p].surface) ==
+                    own_surfaces.end())
+                    index.push_back(p);
+            dom.piece_begin = (uint32_t) begin;
+            dom.piece_count = (uint32_t) (index.size() - begin);
         }
-        T.stats.neighbor_leaves = added.size();
+        T.piece_index.swap(index);
+        T.stats.neighbor_leaves = T.domains.size() - original;
+    }
+
+    /// One primitive per (leaf, surface of its L_surf): a leaf's pieces,
+    /// grouped by surface, become consecutive domains.
+    void split_by_surface() {
+        auto &T = m_tree;
+        std::vector<Domain> out;
+        std::vector<uint32_t> index;
+        out.reserve(T.domains.size());
+        index.reserve(T.piece_index.size());
+        for (const Domain &dom : T.domains) {
+            std::vector<uint32_t> list(T.piece_index.begin() + dom.piece_begin,
+                                       T.piece_index.begin() + dom.piece_begin + dom.piece_count);
+            std::stable_sort(list.begin(), list.end(), [&](uint32_t a, uint32_t b) {
+                return T.pieces[a].surface < T.pieces[b].surface;
+            });
+            Node &nd = T.nodes[dom.node];
+            nd.domain = (int32_t) out.size();
+            nd.domain_count = 0;
+            for (size_t q = 0; q < list.size();) {
+                size_t e = q;
+                uint32_t surface = T.pieces[list[q]].surface;
+                while (e < list.size() && T.pieces[list[e]].surface == surface) ++e;
+                Domain part = dom;
+                part.surface = surface;
+                part.piece_begin = (uint32_t) index.size();
+                part.piece_count = (uint32_t) (e - q);
+                index.insert(index.end(), list.begin() + q, list.begin() + e);
+                out.push_back(part);
+                ++nd.domain_count;
+                q = e;
+            }
+            if (nd.domain_count == 0) {  // a leaf that got no pieces: keep it, never hit
+                out.push_back(dom);
+                nd.domain_count = 1;
+            }
+        }
+        T.domains.swap(out);
+        T.piece_index.swap(index);
     }
 
     void leaves_overlapping(const Box &q, uint32_t node, std::vector<uint32_t> &out) const {
@@ -872,11 +1017,12 @@ private:
         for (auto &d : m_tree.domains) { d.box.lo = d.box.lo + m_origin; d.box.hi = d.box.hi + m_origin; }
     }
 
-    const Surface &m_s;
+    const std::vector<Surface> &m_s;
     TreeParameters m_p;
     Tree m_tree;
-    uint32_t m_nu = 0, m_nv = 0;
-    double m_du = 0, m_dv = 0;
+    std::vector<Grid> m_grid;           // one per surface
+    std::vector<uint64_t> m_grid_end;   // offset + size of each grid, for locate()
+    uint64_t m_samples = 0;
     Vec3 m_origin;
     std::vector<float> m_pos, m_nrm;  // per sample, relative to m_origin
     std::vector<uint8_t> m_flags;     // extremum bits: (max x, min x, max y, ...)

@@ -44,6 +44,7 @@ struct Hit {
     double u = 0, v = 0;
     double u_unwrapped = 0, v_unwrapped = 0;  ///< as the iteration left them
     uint32_t domain = 0;
+    uint32_t surface = 0;  ///< which surface of the figure
     bool valid() const { return t < std::numeric_limits<double>::infinity(); }
 };
 
@@ -63,7 +64,7 @@ class DomainIteration {
 public:
     static constexpr int MaxNewtonSteps = 12;
 
-    DomainIteration(const Surface &s, const Tree &tree) : m_s(s), m_tree(tree) { }
+    DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) { }
 
     /// The nearest root of o + t d = F(u, v) inside domain `index`, t in [0, maxt].
     /// With `any_hit` (shadow rays) the first root found is returned.
@@ -125,7 +126,7 @@ public:
                 // between two close roots to either of them.
                 Hit h2;
                 double t1 = h.t;
-                SurfacePoint at = m_s.eval(h.u_unwrapped, h.v_unwrapped);
+                SurfacePoint at = m_s[pc.surface].eval(h.u_unwrapped, h.v_unwrapped);
                 for (double ts : { pa, 0.5 * (pa + t1) })
                     if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
                                patience) == Status::Hit &&
@@ -254,12 +255,13 @@ private:
     Status newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
                   const Box &box, Hit &out, int patience, bool unique = false) const {
         VECSURF_COUNT(newton);
+        const Surface &S = m_s[pc.surface];
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
         double su = 0.5 * (pc.u1 - pc.u0), sv = 0.5 * (pc.v1 - pc.v0);
         double ulo = pc.u0 - su, uhi = pc.u1 + su, vlo = pc.v0 - sv, vhi = pc.v1 + sv;
-        if (!m_s.wrap_u) { ulo = std::max(ulo, m_s.u_min); uhi = std::min(uhi, m_s.u_max); }
-        if (!m_s.wrap_v) { vlo = std::max(vlo, m_s.v_min); vhi = std::min(vhi, m_s.v_max); }
+        if (!S.wrap_u) { ulo = std::max(ulo, S.u_min); uhi = std::min(uhi, S.u_max); }
+        if (!S.wrap_v) { vlo = std::max(vlo, S.v_min); vhi = std::min(vhi, S.v_max); }
 
         const double quadratic = 1e-5 * m_tree.scale;
         SurfacePoint sp;
@@ -269,7 +271,7 @@ private:
         bool converged = false;
         for (int it = 0; it < MaxNewtonSteps; ++it) {
             VECSURF_COUNT(evals);
-            sp = m_s.eval(u, v);
+            sp = S.eval(u, v);
             ue = u;
             ve = v;
             Vec3 w = sp.p - r.o;
@@ -331,8 +333,9 @@ private:
         out.t = t;
         out.u_unwrapped = u;
         out.v_unwrapped = v;
-        out.u = m_s.wrap_u_value(u);
-        out.v = m_s.wrap_v_value(v);
+        out.u = S.wrap_u_value(u);
+        out.v = S.wrap_v_value(v);
+        out.surface = pc.surface;
         return Status::Hit;
     }
 
@@ -343,10 +346,10 @@ private:
         clip_box(ray, inv_d, box.expanded(m_tree.margin), ta, tb);
         if (!(ta <= tb)) return;
         if (nd.first_child < 0) {
-            if (nd.domain >= 0) {
+            for (int q = 0; nd.domain >= 0 && q < nd.domain_count; ++q) {
                 RayD r = ray;
                 r.maxt = std::min(ray.maxt, best.t);
-                Hit h = intersect_domain(r, (uint32_t) nd.domain);
+                Hit h = intersect_domain(r, (uint32_t) nd.domain + q);
                 if (h.t < best.t) best = h;
             }
             return;
@@ -355,7 +358,7 @@ private:
             walk(ray, (uint32_t) nd.first_child + c, child_box(box, c), best);
     }
 
-    const Surface &m_s;
+    const std::vector<Surface> &m_s;
     const Tree &m_tree;
 };
 

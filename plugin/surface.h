@@ -1,14 +1,16 @@
 /*
     surface.h -- a vector-defined surface F(u, v) placed in the world.
 
-    Holds the compiled expression program, the parameter ranges, the object
-    to world transform and the periodicity of each parameter, and evaluates
-    F, F_u, F_v in world space in double precision for the classification
-    tree and the per-domain iteration.
+    A surface is either an expression program (x, y, z in u and v) or a
+    Bézier patch. Holds the parameter ranges, the object to world transform
+    and the periodicity of each parameter, and evaluates F, F_u, F_v in world
+    space in double precision for the classification tree and the per-domain
+    iteration. A figure is a list of surfaces sharing one tree.
 */
 
 #pragma once
 
+#include "bezier.h"
 #include "expression.h"
 
 #include <algorithm>
@@ -71,8 +73,16 @@ struct SurfacePoint2 : SurfacePoint {
     Vec3 fuu, fuv, fvv;
 };
 
+/// Control point k's coordinate a, as evaluate_bezier reads it.
+struct ControlPoints {
+    const double *c;
+    double operator()(int k, int a) const { return c[3 * k + a]; }
+};
+
 struct Surface {
-    Program program;
+    Program program;                      ///< x, y, z; unused for a patch
+    BezierPatch patch;                    ///< control points; used when is_patch
+    bool is_patch = false;
     double u_min = 0, u_max = 1, v_min = 0, v_max = 1;
     double to_world[3][4] = { { 1, 0, 0, 0 }, { 0, 1, 0, 0 }, { 0, 0, 1, 0 } };
     bool wrap_u = false, wrap_v = false;  ///< F(u_min, v) == F(u_max, v), ...
@@ -98,7 +108,10 @@ struct Surface {
 
     /// Object-space F, F_u, F_v (registers supplied by the caller).
     void eval_object(double u, double v, ScalarJet *regs, ScalarJet out[3]) const {
-        evaluate<1, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs, out);
+        if (is_patch)
+            evaluate_bezier<1>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
+        else
+            evaluate<1, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs, out);
     }
 
     /// World-space F, F_u, F_v at (u, v).
@@ -113,12 +126,12 @@ struct Surface {
     /// (the parts of F that do not depend on v are computed once).
     /// (A program without mark_dependencies() is evaluated whole each time.)
     void begin_row(double u, ScalarJet *regs) const {
-        if (program.uses_v.size() != program.size()) return;
+        if (is_patch || program.uses_v.size() != program.size()) return;
         ScalarJet out[3];
         evaluate<1, ScalarMath>(program, wrap_u_value(u), 0.0, regs, out, Pass::WithoutV);
     }
     SurfacePoint eval_in_row(double u, double v, ScalarJet *regs) const {
-        if (program.uses_v.size() != program.size()) return eval(u, v, regs);
+        if (is_patch || program.uses_v.size() != program.size()) return eval(u, v, regs);
         ScalarJet out[3];
         evaluate<1, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs, out,
                                 Pass::WithV);
@@ -208,7 +221,10 @@ struct Surface {
         if (regs.size() < program.size())
             regs.resize(program.size());
         ScalarJet2 out[3];
-        evaluate<2, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs.data(), out);
+        if (is_patch)
+            evaluate_bezier<2>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
+        else
+            evaluate<2, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs.data(), out);
         SurfacePoint2 s;
         for (int i = 0; i < 3; ++i) {
             const double *m = to_world[i];

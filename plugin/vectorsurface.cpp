@@ -42,6 +42,20 @@ iteration solves o + t d = F(u, v).
    - The parameter ranges; a string holds a constant expression such as ``2*pi``.
      (Default: 0 and 1 for both parameters)
 
+ * - x1, y1, z1, u_min1, ..., x2, ...
+   - |string|
+   - Further surfaces of the same figure, numbered from 1 without gaps: one tree holds
+     them all (the paper's list L_surf). Each has the parameters of the first with its
+     number appended; the named constants are shared.
+
+ * - filename
+   - |string|
+   - Instead of expressions: a figure of Bezier patches of any degree (1 to 15 per
+     direction) in the BPT text layout (the number of patches; then per patch its
+     degrees "m n" and (m+1)(n+1) lines "x y z", row by row, a row running along u).
+     Each patch is a surface on [0, 1]^2 with exact Bernstein derivatives; Newell's
+     teapot (``scenes/teapot.bpt``) has outward normals in this reading.
+
  * - (any other name)
    - |float|
    - A named constant usable in x, y, z and in the ranges (for example ``R``, ``r``).
@@ -99,7 +113,13 @@ iteration solves o + t d = F(u, v).
 The hit carries (u, v) in ``prim_uv``; ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
 F_u x F_v normalized, ``dp_du``/``dp_dv`` are the derivatives with respect to that
 ``uv``, and ``dn_du``/``dn_dv`` come from exact second derivatives when the ray
-flags ask for them. Each leaf domain that holds the surface is one primitive of the
+flags ask for them. ``prim_index`` of the interaction is the surface that was hit
+(0 for a single surface; for a patch file, the patch's place in the file). A figure of
+N surfaces lays their uv squares side by side: surface k's (u, v) maps to
+``uv = ((k + (u - u_min)/(u_max - u_min)) / N, (v - v_min)/(v_max - v_min))``, and
+``eval_parameterization(uv)`` returns the point of that uv. Where F_u x F_v vanishes (a
+pole, a patch edge collapsed to one point) the normal is taken a hair inside the
+parameter rectangle: the limit normal, never NaN. Each leaf domain that holds the surface is one primitive of the
 scene's Embree BVH. In the ``llvm_*`` variants a direct call of
 ``shape.ray_intersect_preliminary(ray)`` walks the whole classification tree and
 returns the scene's hit; in the ``scalar_*`` variants it tests domain ``prim_index``
@@ -164,7 +184,7 @@ public:
                   "scalar_spectral_polarized.");
 
         m_flip_normals = props.get<bool>("flip_normals", false);
-        m_surface = read_surface(props, "vectorsurface", m_expr);
+        m_figure = read_figure(props, "vectorsurface");
         read_tree_parameters(props);
         m_explicit_min_distance = props.has_property("min_distance");
         if (m_explicit_min_distance)
@@ -213,77 +233,129 @@ public:
 
     /// Build the classification tree for the current to_world.
     void build() {
-        set_to_world(m_surface, m_to_world.scalar());
+        std::vector<vecsurf::Surface> &surfaces = m_figure.surfaces;
+        for (auto &s : surfaces) set_to_world(s, m_to_world.scalar());
 
         vecsurf::TreeParameters params = m_params;
         try {
-            m_surface.detect_wrap();
+            for (auto &s : surfaces) s.detect_wrap();
             if (!m_explicit_min_distance) {
                 params.min_distance = bbox_diagonal_estimate();
                 params.default_sample_budget = DefaultSampleBudget;
             }
-            m_tree = vecsurf::TreeBuilder(m_surface, params).build();
+            m_tree = vecsurf::TreeBuilder(surfaces, params).build();
         } catch (const vecsurf::TreeError &e) {
             Throw("vectorsurface: %s", e.what());
         }
         m_min_distance_used = m_tree.stats.min_distance;
-        m_iteration = std::make_unique<vecsurf::DomainIteration>(m_surface, m_tree);
-        m_surface_area = integrate_area();
-        m_has_singular = find_singular();
-        // The parameter ranges as floats that lie inside them
-        auto inside = [](double lo, double hi, ScalarFloat &flo, ScalarFloat &fhi) {
-            flo = (ScalarFloat) lo;
-            fhi = (ScalarFloat) hi;
-            if ((double) flo < lo) flo = std::nextafter(flo, fhi);
-            if ((double) fhi > hi) fhi = std::nextafter(fhi, flo);
-        };
-        inside(m_surface.u_min, m_surface.u_max, m_u_lo, m_u_hi);
-        inside(m_surface.v_min, m_surface.v_max, m_v_lo, m_v_hi);
+        m_iteration = std::make_unique<vecsurf::DomainIteration>(surfaces, m_tree);
+        m_surface_area = 0;
+        m_has_singular = false;
+        for (const auto &s : surfaces) {
+            m_surface_area += integrate_area(s);
+            m_has_singular |= find_singular(s);
+        }
+        upload_figure();
+    }
+
+    /// Per surface, what the interaction reads: the parameter ranges (and
+    /// floats that lie inside them), and a patch's control points.
+    void upload_figure() {
+        const auto &surfaces = m_figure.surfaces;
+        size_t n = surfaces.size();
+        m_ranges.assign(RangeFields * n, 0.f);
+        for (size_t k = 0; k < n; ++k) {
+            const vecsurf::Surface &s = surfaces[k];
+            float *r = &m_ranges[RangeFields * k];
+            auto inside = [](double lo, double hi, float &flo, float &fhi) {
+                flo = (float) lo;
+                fhi = (float) hi;
+                if ((double) flo < lo) flo = std::nextafter(flo, fhi);
+                if ((double) fhi > hi) fhi = std::nextafter(fhi, flo);
+            };
+            inside(s.u_min, s.u_max, r[0], r[1]);
+            inside(s.v_min, s.v_max, r[2], r[3]);
+            r[4] = (float) s.u_min;
+            r[5] = (float) s.v_min;
+            r[6] = (float) (s.u_max - s.u_min);
+            r[7] = (float) (s.v_max - s.v_min);
+        }
+        m_is_patches = n > 0 && surfaces[0].is_patch;
+        m_max_registers = 0;
+        for (const auto &s : surfaces) m_max_registers = std::max(m_max_registers, s.program.size());
+        if (m_is_patches) {
+            // The interaction evaluates every patch at the highest degree:
+            // degree elevation is exact, and one traced evaluation serves all
+            m_deg_u = m_deg_v = 1;
+            for (const auto &s : surfaces) {
+                m_deg_u = std::max(m_deg_u, s.patch.deg_u);
+                m_deg_v = std::max(m_deg_v, s.patch.deg_v);
+            }
+            size_t stride = 3 * (size_t) (m_deg_u + 1) * (m_deg_v + 1);
+            m_control.assign(stride * n, 0.0);
+            for (size_t k = 0; k < n; ++k) {
+                vecsurf::BezierPatch e = vecsurf::elevate(surfaces[k].patch, m_deg_u, m_deg_v);
+                std::copy(e.control.begin(), e.control.end(), m_control.begin() + stride * k);
+            }
+        }
+        std::vector<uint32_t> prim_surface(m_tree.domains.size());
+        for (size_t d = 0; d < m_tree.domains.size(); ++d)
+            prim_surface[d] = m_tree.domains[d].surface;
+        m_ranges_buf = dr::load<FloatBuffer>(m_ranges.data(), m_ranges.size());
+        m_prim_surface = dr::load<UInt32Buffer>(prim_surface.data(), prim_surface.size());
+        if (m_is_patches)
+            m_control_buf = dr::load<Float64Buffer>(m_control.data(), m_control.size());
     }
 
     double bbox_diagonal_estimate() const {
-        vecsurf::Vec3 lo, hi;
-        if (!m_surface.grid_bounds(65, lo, hi))
-            throw vecsurf::TreeError(
-                "the surface is not finite everywhere on its parameter ranges: an "
-                "expression is undefined there (sqrt or log of a negative value, "
-                "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
+        vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+        for (const auto &s : m_figure.surfaces) {
+            vecsurf::Vec3 a, b;
+            if (!s.grid_bounds(m_figure.surfaces.size() > 1 ? 9 : 65, a, b))
+                throw vecsurf::TreeError(
+                    "the surface is not finite everywhere on its parameter ranges: an "
+                    "expression is undefined there (sqrt or log of a negative value, "
+                    "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
+            for (int k = 0; k < 3; ++k) {
+                lo[k] = std::min(lo[k], a[k]);
+                hi[k] = std::max(hi[k], b[k]);
+            }
+        }
         double d = vecsurf::norm(hi - lo);
         if (!(d > 0) || !std::isfinite(d))
             throw vecsurf::TreeError("the bounding box of the surface is degenerate or infinite");
         return d;
     }
 
-    /// Surface area by 4-point Gauss-Legendre on a 64 x 64 grid of cells.
-    double integrate_area() const {
-        const int C = 64;
+    /// Surface area by 4-point Gauss-Legendre on a grid of cells (64 x 64 for
+    /// a single surface, 16 x 16 per patch of a figure).
+    double integrate_area(const vecsurf::Surface &s) const {
+        const int C = m_figure.surfaces.size() > 1 ? 16 : 64;
         const double x[4] = { -0.8611363115940526, -0.3399810435848563,
                               0.3399810435848563, 0.8611363115940526 };
         const double w[4] = { 0.3478548451374538, 0.6521451548625461,
                               0.6521451548625461, 0.3478548451374538 };
-        double du = (m_surface.u_max - m_surface.u_min) / C,
-               dv = (m_surface.v_max - m_surface.v_min) / C, area = 0;
+        double du = (s.u_max - s.u_min) / C, dv = (s.v_max - s.v_min) / C, area = 0;
         for (int i = 0; i < C; ++i)
             for (int j = 0; j < C; ++j)
                 for (int a = 0; a < 4; ++a)
                     for (int b = 0; b < 4; ++b) {
-                        double u = m_surface.u_min + du * (i + 0.5 + 0.5 * x[a]),
-                               v = m_surface.v_min + dv * (j + 0.5 + 0.5 * x[b]);
-                        vecsurf::SurfacePoint s = m_surface.eval(u, v);
-                        area += w[a] * w[b] * vecsurf::norm(vecsurf::cross(s.fu, s.fv));
+                        double u = s.u_min + du * (i + 0.5 + 0.5 * x[a]),
+                               v = s.v_min + dv * (j + 0.5 + 0.5 * x[b]);
+                        vecsurf::SurfacePoint p = s.eval(u, v);
+                        area += w[a] * w[b] * vecsurf::norm(vecsurf::cross(p.fu, p.fv));
                     }
         return area * du * dv * 0.25;
     }
 
-    /// Does F_u x F_v vanish somewhere (poles, apices, degenerate edges)?
-    bool find_singular() const {
-        const int G = 129;
+    /// Does F_u x F_v vanish somewhere (poles, apices, collapsed patch edges)?
+    static bool find_singular(const vecsurf::Surface &s) {
+        const int G = s.is_patch ? 17 : 129;
         for (int i = 0; i < G; ++i)
             for (int j = 0; j < G; ++j) {
-                vecsurf::SurfacePoint s = m_surface.eval(
-                    m_surface.u_min + (m_surface.u_max - m_surface.u_min) * i / (G - 1),
-                    m_surface.v_min + (m_surface.v_max - m_surface.v_min) * j / (G - 1));
-                if (vecsurf::is_singular(s.fu, s.fv)) return true;
+                vecsurf::SurfacePoint p = s.eval(s.u_min + (s.u_max - s.u_min) * i / (G - 1),
+                                                 s.v_min + (s.v_max - s.v_min) * j / (G - 1));
+                if (vecsurf::is_singular(p.fu, p.fv)) return true;
             }
         return false;
     }
@@ -405,79 +477,64 @@ public:
         if (!m_is_instance && recursion_depth > 0)
             return dr::zeros<SurfaceInteraction3f>();
 
-        bool need_dn = has_flag(ray_flags, RayFlags::dNSdUV) ||
-                       has_flag(ray_flags, RayFlags::dNGdUV);
-
-        // prim_uv travels in single precision: rounding may carry it past the
-        // end of a range (float(pi) > pi), where F_u x F_v can turn around
-        Float u = dr::clip(pi.prim_uv.x(), m_u_lo, m_u_hi),
-              v = dr::clip(pi.prim_uv.y(), m_v_lo, m_v_hi);
-        WorldJets J = need_dn ? world_jets<2>(u, v) : world_jets<1>(u, v);
-
-        Vector3f N = dr::cross(J.fu, J.fv);
-        if (m_has_singular) {
-            // Where F_u x F_v vanishes (a pole), take the normal a hair inside
-            Float eps_u = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.u_max - m_surface.u_min)),
-                  eps_v = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.v_max - m_surface.v_min));
-            Float cu = (ScalarFloat) (0.5 * (m_surface.u_min + m_surface.u_max)),
-                  cv = (ScalarFloat) (0.5 * (m_surface.v_min + m_surface.v_max));
-            Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
-                  v2 = v + dr::select(v < cv, eps_v, -eps_v);
-            WorldJets K = world_jets<1>(u2, v2);
-            Vector3f N2 = dr::cross(K.fu, K.fv);
-            Mask singular = dr::squared_norm(N) <=
-                            (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
-                                dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
-            N = dr::select(singular, N2, N);
-        }
-        Float inv_len = dr::rcp(dr::norm(N));
-        Normal3f n(N * inv_len);
-        if (m_flip_normals)
-            n = -n;
-
-        ScalarFloat su = (ScalarFloat) (m_surface.u_max - m_surface.u_min),
-                    sv = (ScalarFloat) (m_surface.v_max - m_surface.v_min);
-
-        SurfaceInteraction3f si = dr::zeros<SurfaceInteraction3f>();
+        // The primitive (a domain and one surface of its L_surf) names the surface
+        UInt32 surface(0u);
+        if (surface_count() > 1)
+            surface = dr::gather<UInt32>(m_prim_surface, pi.prim_index, active);
+        SurfaceInteraction3f si = interaction_at(pi.prim_uv.x(), pi.prim_uv.y(), surface,
+                                                 ray_flags, active);
         si.t = dr::select(active, pi.t, dr::Infinity<Float>);
-        si.p = J.p;
-        si.n = n;
-        si.sh_frame.n = n;
-        si.uv = Point2f((u - (ScalarFloat) m_surface.u_min) / su,
-                        (v - (ScalarFloat) m_surface.v_min) / sv);
-        si.dp_du = J.fu * su;
-        si.dp_dv = J.fv * sv;
-        if (need_dn) {
-            // Weingarten: d(N/|N|) = (dN - n (n . dN)) / |N|, with dN from F_uu, F_uv, F_vv
-            Vector3f n_raw = N * inv_len;
-            Vector3f Nu = dr::cross(J.fuu, J.fv) + dr::cross(J.fu, J.fuv),
-                     Nv = dr::cross(J.fuv, J.fv) + dr::cross(J.fu, J.fvv);
-            Vector3f dn_du = (Nu - n_raw * dr::dot(n_raw, Nu)) * inv_len * su,
-                     dn_dv = (Nv - n_raw * dr::dot(n_raw, Nv)) * inv_len * sv;
-            ScalarFloat s = m_flip_normals ? -1.f : 1.f;
-            si.dn_du = dn_du * s;
-            si.dn_dv = dn_dv * s;
-        }
-        si.prim_index = pi.prim_index;
-        si.shape = this;
-        si.instance = nullptr;
+        return si;
+    }
+
+    /// The point of the figure at `uv` in the same coordinates as `si.uv`:
+    /// for a figure of N surfaces, u in [k/N, (k+1)/N] is surface k.
+    SurfaceInteraction3f eval_parameterization(const Point2f &uv, uint32_t ray_flags,
+                                               Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        ScalarFloat n = (ScalarFloat) surface_count();
+        Float x = dr::clip(uv.x(), 0.f, 1.f) * n;
+        UInt32 surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
+        Ranges R = ranges_of(surface, active);
+        Float u = R.u_min + (x - Float(surface)) * R.su,
+              v = R.v_min + dr::clip(uv.y(), 0.f, 1.f) * R.sv;
+        SurfaceInteraction3f si = interaction_at(u, v, surface, ray_flags, active);
+        si.t = dr::select(active, Float(0.f), dr::Infinity<Float>);
         return si;
     }
 
     //! @}
     // =============================================================
 
+    std::string figure_string() const {
+        std::ostringstream oss;
+        const auto &S = m_figure.surfaces;
+        if (m_is_patches) {
+            oss << "  filename = \"" << m_figure.filename << "\"," << std::endl
+                << "  surfaces = " << S.size() << " Bezier patches (degree " << m_deg_u
+                << " x " << m_deg_v << " at most)," << std::endl;
+            return oss.str();
+        }
+        if (S.size() > 1) oss << "  surfaces = " << S.size() << "," << std::endl;
+        for (size_t k = 0; k < S.size(); ++k) {
+            std::string sfx = k == 0 ? "" : std::to_string(k);
+            const auto &e = m_figure.expr[k];
+            oss << "  x" << sfx << " = \"" << e[0] << "\"," << std::endl
+                << "  y" << sfx << " = \"" << e[1] << "\"," << std::endl
+                << "  z" << sfx << " = \"" << e[2] << "\"," << std::endl
+                << "  u" << sfx << " = [" << S[k].u_min << ", " << S[k].u_max << "]"
+                << (S[k].wrap_u ? " (wraps)" : "") << "," << std::endl
+                << "  v" << sfx << " = [" << S[k].v_min << ", " << S[k].v_max << "]"
+                << (S[k].wrap_v ? " (wraps)" : "") << "," << std::endl;
+        }
+        return oss.str();
+    }
+
     std::string to_string() const override {
         const auto &s = m_tree.stats;
         std::ostringstream oss;
         oss << "VectorSurface[" << std::endl
-            << "  x = \"" << m_expr[0] << "\"," << std::endl
-            << "  y = \"" << m_expr[1] << "\"," << std::endl
-            << "  z = \"" << m_expr[2] << "\"," << std::endl
-            << "  u = [" << m_surface.u_min << ", " << m_surface.u_max << "]"
-            << (m_surface.wrap_u ? " (wraps)" : "") << "," << std::endl
-            << "  v = [" << m_surface.v_min << ", " << m_surface.v_max << "]"
-            << (m_surface.wrap_v ? " (wraps)" : "") << "," << std::endl
+            << figure_string()
             << "  gamma = " << m_params.gamma << "," << std::endl
             << "  min_distance = " << m_min_distance_used
             << (m_explicit_min_distance ? "" : " (default)") << ","
@@ -520,22 +577,165 @@ public:
     MI_DECLARE_CLASS(VectorSurface)
 
 private:
+    // =============================================================
+    //! @{ \name The interaction at a parameter point
+    // =============================================================
+
+    using FloatBuffer = DynamicBuffer<Float>;
+    using UInt32Buffer = DynamicBuffer<UInt32>;
+    using Float64Buffer = DynamicBuffer<Float64>;
+
+    /// Floats per surface in m_ranges: u_lo, u_hi, v_lo, v_hi (floats inside
+    /// the ranges), u_min, v_min, u_max - u_min, v_max - v_min.
+    static constexpr size_t RangeFields = 8;
+
+    size_t surface_count() const { return m_figure.surfaces.size(); }
+
+    struct Ranges {
+        Float u_lo, u_hi, v_lo, v_hi, u_min, v_min, su, sv;
+    };
+
+    Ranges ranges_of(const UInt32 &surface, Mask active) const {
+        Ranges R;
+        Float *f[RangeFields] = { &R.u_lo, &R.u_hi, &R.v_lo, &R.v_hi,
+                                  &R.u_min, &R.v_min, &R.su, &R.sv };
+        for (size_t k = 0; k < RangeFields; ++k) {
+            if (surface_count() == 1)
+                *f[k] = m_ranges[k];
+            else
+                *f[k] = dr::gather<Float>(m_ranges_buf, surface * (uint32_t) RangeFields +
+                                                            (uint32_t) k, active);
+        }
+        return R;
+    }
+
+    /// Everything the ray flags ask for at (u, v) of `surface`; t is left to the caller.
+    SurfaceInteraction3f interaction_at(Float u, Float v, const UInt32 &surface,
+                                        uint32_t ray_flags, Mask active) const {
+        bool need_dn = has_flag(ray_flags, RayFlags::dNSdUV) ||
+                       has_flag(ray_flags, RayFlags::dNGdUV);
+        Ranges R = ranges_of(surface, active);
+
+        // prim_uv travels in single precision: rounding may carry it past the
+        // end of a range (float(pi) > pi), where F_u x F_v can turn around
+        u = dr::clip(u, R.u_lo, R.u_hi);
+        v = dr::clip(v, R.v_lo, R.v_hi);
+        WorldJets J = need_dn ? world_jets<2>(u, v, surface, active)
+                              : world_jets<1>(u, v, surface, active);
+
+        Vector3f N = dr::cross(J.fu, J.fv);
+        if (m_has_singular) {
+            // Where F_u x F_v vanishes (a pole, a collapsed patch edge), take
+            // the normal a hair inside the parameter rectangle
+            Float eps_u = (ScalarFloat) vecsurf::SingularNudge * R.su,
+                  eps_v = (ScalarFloat) vecsurf::SingularNudge * R.sv;
+            Float cu = R.u_min + 0.5f * R.su, cv = R.v_min + 0.5f * R.sv;
+            Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
+                  v2 = v + dr::select(v < cv, eps_v, -eps_v);
+            WorldJets K = world_jets<1>(u2, v2, surface, active);
+            Vector3f N2 = dr::cross(K.fu, K.fv);
+            Mask singular = dr::squared_norm(N) <=
+                            (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
+                                dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
+            N = dr::select(singular, N2, N);
+        }
+        Float inv_len = dr::rcp(dr::norm(N));
+        Normal3f n(N * inv_len);
+        if (m_flip_normals)
+            n = -n;
+
+        // si.uv: (u, v) scaled to [0, 1]; a figure of N surfaces lays them side
+        // by side along u (surface k in [k/N, (k+1)/N]), so d/du_uv = N su d/du
+        ScalarFloat count = (ScalarFloat) surface_count();
+        Float su = R.su * count, sv = R.sv;
+
+        SurfaceInteraction3f si = dr::zeros<SurfaceInteraction3f>();
+        si.p = J.p;
+        si.n = n;
+        si.sh_frame.n = n;
+        si.uv = Point2f((Float(surface) + (u - R.u_min) / R.su) / count, (v - R.v_min) / R.sv);
+        si.dp_du = J.fu * su;
+        si.dp_dv = J.fv * sv;
+        if (need_dn) {
+            // Weingarten: d(N/|N|) = (dN - n (n . dN)) / |N|, with dN from F_uu, F_uv, F_vv
+            Vector3f n_raw = N * inv_len;
+            Vector3f Nu = dr::cross(J.fuu, J.fv) + dr::cross(J.fu, J.fuv),
+                     Nv = dr::cross(J.fuv, J.fv) + dr::cross(J.fu, J.fvv);
+            Vector3f dn_du = (Nu - n_raw * dr::dot(n_raw, Nu)) * inv_len * su,
+                     dn_dv = (Nv - n_raw * dr::dot(n_raw, Nv)) * inv_len * sv;
+            ScalarFloat s = m_flip_normals ? -1.f : 1.f;
+            si.dn_du = dn_du * s;
+            si.dn_dv = dn_dv * s;
+        }
+        si.prim_index = surface;
+        si.shape = this;
+        si.instance = nullptr;
+        return si;
+    }
+
     struct WorldJets {
         Point3f p;
         Vector3f fu, fv, fuu, fuv, fvv;
     };
 
     /// F and its derivatives in world space, on the variant's own types.
-    template <int Order> WorldJets world_jets(const Float &u, const Float &v) const {
+    template <int Order>
+    WorldJets world_jets(const Float &u, const Float &v, const UInt32 &surface,
+                         Mask active) const {
         using J = vecsurf::Jet<Float, Order, JitMath<Float>>;
         J out[3];
-        if constexpr (dr::is_jit_v<Float>) {
-            std::vector<J> regs(m_surface.program.size());
-            vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, u, v, regs.data(), out);
+        if (m_is_patches) {
+            // Bernstein sums in double: near a collapsed edge F_v is a small
+            // difference of large terms
+            using J64 = vecsurf::Jet<Float64, Order, JitMath<Float64>>;
+            J64 o[3];
+            UInt32 base = surface * (uint32_t) (3 * (m_deg_u + 1) * (m_deg_v + 1));
+            auto P = [&](int k, int a) {
+                if (surface_count() == 1)
+                    return Float64(m_control[3 * k + a]);
+                return dr::gather<Float64>(m_control_buf, base + (uint32_t) (3 * k + a), active);
+            };
+            vecsurf::evaluate_bezier<Order, Float64>(m_deg_u, m_deg_v, P, Float64(u), Float64(v), o);
+            for (int a = 0; a < 3; ++a) {
+                out[a].v = Float(o[a].v);
+                out[a].du = Float(o[a].du);
+                out[a].dv = Float(o[a].dv);
+                if constexpr (Order == 2) {
+                    out[a].uu = Float(o[a].uu);
+                    out[a].uv = Float(o[a].uv);
+                    out[a].vv = Float(o[a].vv);
+                }
+            }
         } else {
-            thread_local std::vector<J> regs;  // no allocation per interaction
-            if (regs.size() < m_surface.program.size()) regs.resize(m_surface.program.size());
-            vecsurf::evaluate<Order, JitMath<Float>>(m_surface.program, u, v, regs.data(), out);
+            // Expression surfaces; a figure of several evaluates each and selects
+            for (size_t k = 0; k < surface_count(); ++k) {
+                const vecsurf::Program &program = m_figure.surfaces[k].program;
+                J o[3];
+                if constexpr (dr::is_jit_v<Float>) {
+                    std::vector<J> regs(program.size());
+                    vecsurf::evaluate<Order, JitMath<Float>>(program, u, v, regs.data(), o);
+                } else {
+                    if (surface_count() > 1 && surface != (uint32_t) k) continue;
+                    thread_local std::vector<J> regs;  // no allocation per interaction
+                    if (regs.size() < program.size()) regs.resize(program.size());
+                    vecsurf::evaluate<Order, JitMath<Float>>(program, u, v, regs.data(), o);
+                }
+                if (k == 0) {
+                    for (int a = 0; a < 3; ++a) out[a] = o[a];
+                    continue;
+                }
+                Mask here = surface == (uint32_t) k;
+                for (int a = 0; a < 3; ++a) {
+                    out[a].v = dr::select(here, o[a].v, out[a].v);
+                    out[a].du = dr::select(here, o[a].du, out[a].du);
+                    out[a].dv = dr::select(here, o[a].dv, out[a].dv);
+                    if constexpr (Order == 2) {
+                        out[a].uu = dr::select(here, o[a].uu, out[a].uu);
+                        out[a].uv = dr::select(here, o[a].uv, out[a].uv);
+                        out[a].vv = dr::select(here, o[a].vv, out[a].vv);
+                    }
+                }
+            }
         }
         const AffineTransform4f &M = m_to_world.value();
         WorldJets w;
@@ -549,6 +749,9 @@ private:
         }
         return w;
     }
+
+    //! @}
+    // =============================================================
 
     template <typename Ray3fP> static vecsurf::RayD to_double(const Ray3fP &ray, size_t i) {
         vecsurf::RayD r;
@@ -634,17 +837,24 @@ private:
         return { vv != 0u, tt, uv, UInt32P((uint32_t) -1), pp };
     }
 
-    vecsurf::Surface m_surface;
+    Figure m_figure;
     vecsurf::TreeParameters m_params;
     vecsurf::Tree m_tree;
     std::unique_ptr<vecsurf::DomainIteration> m_iteration;
-    std::string m_expr[3];
     double m_surface_area = 0;
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;
     bool m_has_singular = false;
     bool m_flip_normals = false;
-    ScalarFloat m_u_lo = 0, m_u_hi = 1, m_v_lo = 0, m_v_hi = 1;
+    // What the interaction reads, per surface (see upload_figure)
+    std::vector<float> m_ranges;
+    std::vector<double> m_control;   ///< patches elevated to (m_deg_u, m_deg_v)
+    FloatBuffer m_ranges_buf;
+    UInt32Buffer m_prim_surface;     ///< surface of each primitive
+    Float64Buffer m_control_buf;
+    bool m_is_patches = false;
+    int m_deg_u = 0, m_deg_v = 0;
+    size_t m_max_registers = 0;
 
     MI_TRAVERSE_CB(Base)
 };

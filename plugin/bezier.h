@@ -1,0 +1,226 @@
+/*
+    bezier.h -- tensor-product Bézier patches: Bernstein evaluation with exact
+    first and second derivatives, and the BPT text layout they come in.
+
+    F(u, v) = sum_i sum_j P_ij B_i^m(u) B_j^n(v),  u, v in [0, 1].
+    A BPT file lists P_ij row by row, a row running along u:
+
+        <number of patches>
+        <m> <n>
+        (m + 1) (n + 1) lines "x y z": P_00 P_10 .. P_m0, P_01 .. P_m1, ...
+        ... for every patch
+
+    (With this reading Newell's teapot has F_u x F_v pointing outwards.)
+*/
+
+#pragma once
+
+#include <cmath>
+#include <fstream>
+#include <sstream>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace vecsurf {
+
+/// Highest degree per direction (the basis lives on the stack).
+constexpr int MaxBezierDegree = 15;
+
+struct BezierPatch {
+    int deg_u = 0, deg_v = 0;
+    std::vector<double> control;  ///< x, y, z of P_ij at 3 ((deg_v + 1) i + j), i along u
+
+    size_t points() const { return (size_t) (deg_u + 1) * (deg_v + 1); }
+};
+
+/// B_i^n(t) and its first two derivatives, i = 0..n (1 <= n <= MaxBezierDegree),
+/// by the recurrence B_i^k = (1 - t) B_i^{k-1} + t B_{i-1}^{k-1}; the
+/// derivatives come from the bases of degree n - 1 and n - 2 met on the way:
+/// B' = n (B_{i-1}^{n-1} - B_i^{n-1}), B'' = n (n-1) (B_{i-2}^{n-2} - 2 B_{i-1}^{n-2} + B_i^{n-2}).
+template <typename T>
+void bernstein(int n, const T &t, T *b, T *d1, T *d2) {
+    T s = T(1.0) - t;
+    T lower1[MaxBezierDegree + 1], lower2[MaxBezierDegree + 1];  // degrees n - 1, n - 2
+    b[0] = T(1.0);
+    for (int k = 1; k <= n + 1; ++k) {
+        if (k - 1 == n - 2)
+            for (int i = 0; i < k; ++i) lower2[i] = b[i];
+        if (k - 1 == n - 1)
+            for (int i = 0; i < k; ++i) lower1[i] = b[i];
+        if (k > n) break;
+        // Raise b from degree k - 1 to degree k, from the top down
+        b[k] = t * b[k - 1];
+        for (int i = k - 1; i >= 1; --i)
+            b[i] = s * b[i] + t * b[i - 1];
+        b[0] = s * b[0];
+    }
+    auto at = [](const T *x, int i, int deg) { return i >= 0 && i <= deg ? x[i] : T(0.0); };
+    for (int i = 0; i <= n; ++i) {
+        d1[i] = T((double) n) * (at(lower1, i - 1, n - 1) - at(lower1, i, n - 1));
+        d2[i] = n >= 2 ? T((double) (n * (n - 1))) *
+                             (at(lower2, i - 2, n - 2) - T(2.0) * at(lower2, i - 1, n - 2) +
+                              at(lower2, i, n - 2))
+                       : T(0.0);
+    }
+}
+
+/**
+ * F, F_u, F_v (and with Order 2 F_uu, F_uv, F_vv) of one patch, object space.
+ * `P(k, axis)` returns coordinate `axis` of control point k (a double, or a
+ * per-lane value gathered by the caller); `out` are Jet-like: v, du, dv
+ * (uu, uv, vv).
+ */
+template <int Order, typename T, typename Jet, typename Control>
+void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T &v, Jet out[3]) {
+    T bu[MaxBezierDegree + 1], du[MaxBezierDegree + 1], duu[MaxBezierDegree + 1];
+    T bv[MaxBezierDegree + 1], dv[MaxBezierDegree + 1], dvv[MaxBezierDegree + 1];
+    bernstein(deg_u, u, bu, du, duu);
+    bernstein(deg_v, v, bv, dv, dvv);
+    for (int a = 0; a < 3; ++a) {
+        out[a].v = out[a].du = out[a].dv = T(0.0);
+        if constexpr (Order == 2) out[a].uu = out[a].uv = out[a].vv = T(0.0);
+    }
+    for (int i = 0; i <= deg_u; ++i) {
+        // Contract along v first: one row's point and its v-derivatives
+        T r[3], rv[3], rvv[3];
+        for (int a = 0; a < 3; ++a) r[a] = rv[a] = rvv[a] = T(0.0);
+        for (int j = 0; j <= deg_v; ++j) {
+            int k = i * (deg_v + 1) + j;
+            for (int a = 0; a < 3; ++a) {
+                T p = T(P(k, a));
+                r[a] = r[a] + bv[j] * p;
+                rv[a] = rv[a] + dv[j] * p;
+                if constexpr (Order == 2) rvv[a] = rvv[a] + dvv[j] * p;
+            }
+        }
+        for (int a = 0; a < 3; ++a) {
+            out[a].v = out[a].v + bu[i] * r[a];
+            out[a].du = out[a].du + du[i] * r[a];
+            out[a].dv = out[a].dv + bu[i] * rv[a];
+            if constexpr (Order == 2) {
+                out[a].uu = out[a].uu + duu[i] * r[a];
+                out[a].uv = out[a].uv + du[i] * rv[a];
+                out[a].vv = out[a].vv + bu[i] * rvv[a];
+            }
+        }
+    }
+}
+
+/// The same patch at degrees (m, n) >= its own, by degree elevation (exact):
+/// Q_i = i/(m+1) P_{i-1} + (1 - i/(m+1)) P_i, once per added degree.
+inline BezierPatch elevate(const BezierPatch &p, int m, int n) {
+    BezierPatch q = p;
+    auto raise = [](const BezierPatch &a, bool along_u) {
+        BezierPatch b;
+        b.deg_u = a.deg_u + (along_u ? 1 : 0);
+        b.deg_v = a.deg_v + (along_u ? 0 : 1);
+        b.control.assign(3 * b.points(), 0.0);
+        int d = along_u ? a.deg_u + 1 : a.deg_v + 1;  // the new degree
+        for (int i = 0; i <= b.deg_u; ++i)
+            for (int j = 0; j <= b.deg_v; ++j) {
+                int r = along_u ? i : j;
+                double w = (double) r / d;
+                for (int c = 0; c < 3; ++c) {
+                    auto P = [&](int ii, int jj) {
+                        return a.control[3 * (ii * (a.deg_v + 1) + jj) + c];
+                    };
+                    double lo = 0, hi = 0;
+                    if (along_u) {
+                        if (i > 0) lo = P(i - 1, j);
+                        if (i < d) hi = P(i, j);
+                    } else {
+                        if (j > 0) lo = P(i, j - 1);
+                        if (j < d) hi = P(i, j);
+                    }
+                    b.control[3 * (i * (b.deg_v + 1) + j) + c] = w * lo + (1 - w) * hi;
+                }
+            }
+        return b;
+    };
+    while (q.deg_u < m) q = raise(q, true);
+    while (q.deg_v < n) q = raise(q, false);
+    return q;
+}
+
+struct BezierError : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
+
+/// Read patches in the BPT text layout; errors name the file and the line.
+inline std::vector<BezierPatch> read_bpt(std::istream &in, const std::string &name) {
+    std::vector<BezierPatch> patches;
+    std::string line;
+    size_t line_no = 0;
+    auto fail = [&](const std::string &what) {
+        std::ostringstream oss;
+        oss << name << ", line " << line_no << ": " << what;
+        throw BezierError(oss.str());
+    };
+    // The next line that is not blank, split into numbers
+    auto numbers = [&](size_t expected, const char *what) {
+        std::vector<double> values;
+        while (std::getline(in, line)) {
+            ++line_no;
+            std::istringstream ls(line);
+            std::string tok;
+            values.clear();
+            while (ls >> tok) {
+                char *end = nullptr;
+                double x = std::strtod(tok.c_str(), &end);
+                if (end == tok.c_str() || *end != '\0')
+                    fail("'" + tok + "' is not a number (expected " + what + ")");
+                values.push_back(x);
+            }
+            if (values.empty()) continue;
+            if (values.size() != expected) {
+                std::ostringstream oss;
+                oss << "expected " << expected << " number" << (expected > 1 ? "s" : "")
+                    << " (" << what << "), found " << values.size();
+                fail(oss.str());
+            }
+            return values;
+        }
+        fail(std::string("the file ends where ") + what + " should follow");
+        return values;
+    };
+    double count = numbers(1, "the number of patches")[0];
+    if (!(count >= 1 && count <= 1e6 && count == std::floor(count)))
+        fail("the number of patches must be a whole number >= 1");
+    for (size_t p = 0; p < (size_t) count; ++p) {
+        std::vector<double> deg = numbers(2, "the degrees in u and v of a patch");
+        BezierPatch patch;
+        for (int a = 0; a < 2; ++a)
+            if (!(deg[a] >= 1 && deg[a] <= MaxBezierDegree && deg[a] == std::floor(deg[a])))
+                fail("a patch's degree must be a whole number from 1 to " +
+                     std::to_string(MaxBezierDegree));
+        patch.deg_u = (int) deg[0];
+        patch.deg_v = (int) deg[1];
+        // A row of the file runs along u (m + 1 points); rows follow each other along v
+        patch.control.assign(3 * patch.points(), 0.0);
+        for (size_t k = 0; k < patch.points(); ++k) {
+            std::vector<double> xyz = numbers(3, "a control point x y z");
+            size_t i = k % (size_t) (patch.deg_u + 1), j = k / (size_t) (patch.deg_u + 1);
+            for (int a = 0; a < 3; ++a) {
+                if (!std::isfinite(xyz[a])) fail("a control point is not finite");
+                patch.control[3 * (i * (patch.deg_v + 1) + j) + a] = xyz[a];
+            }
+        }
+        patches.push_back(std::move(patch));
+    }
+    while (std::getline(in, line)) {
+        ++line_no;
+        if (line.find_first_not_of(" \t\r") != std::string::npos)
+            fail("text after the last patch (the count at the top says " +
+                 std::to_string((size_t) count) + ")");
+    }
+    return patches;
+}
+
+inline std::vector<BezierPatch> read_bpt_file(const std::string &path) {
+    std::ifstream in(path);
+    if (!in) throw BezierError("cannot open " + path);
+    return read_bpt(in, path);
+}
+
+} // namespace vecsurf
