@@ -556,6 +556,24 @@ private:
         return { m_pos[3 * (size_t) i], m_pos[3 * (size_t) i + 1], m_pos[3 * (size_t) i + 2] };
     }
 
+    /// Do the normals of these samples leave the cone of half-angle max_normal_angle
+    /// around their mean?
+    bool normals_spread(const uint32_t *idx, size_t count) const {
+        double m[3] = { 0, 0, 0 };
+        for (size_t s = 0; s < count; ++s)
+            for (int a = 0; a < 3; ++a) m[a] += m_nrm[3 * (size_t) idx[s] + a];
+        double len = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+        if (!(len > 0)) return false;  // only singular samples: no normal to judge
+        double cos_max = std::cos(m_p.max_normal_angle);
+        for (size_t s = 0; s < count; ++s) {
+            const float *nn = &m_nrm[3 * (size_t) idx[s]];
+            if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) continue;  // singular point
+            double c = (nn[0] * m[0] + nn[1] * m[1] + nn[2] * m[2]) / len;
+            if (c < cos_max) return true;
+        }
+        return false;
+    }
+
     /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test),
     /// for each surface of its L_surf: at most one extremum per axis for each.
     bool wants_split(const uint32_t *idx, size_t count) const {
@@ -578,17 +596,13 @@ private:
             }
         }
         if (m_p.split == SplitCriterion::ExtremaNormals) {
-            double m[3] = { 0, 0, 0 };
-            for (size_t s = 0; s < count; ++s)
-                for (int a = 0; a < 3; ++a) m[a] += m_nrm[3 * (size_t) idx[s] + a];
-            double len = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
-            if (!(len > 0)) return false;  // only singular samples: no normal to judge
-            double cos_max = std::cos(m_p.max_normal_angle);
-            for (size_t s = 0; s < count; ++s) {
-                const float *nn = &m_nrm[3 * (size_t) idx[s]];
-                if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) continue;  // singular point
-                double c = (nn[0] * m[0] + nn[1] * m[1] + nn[2] * m[2]) / len;
-                if (c < cos_max) return true;
+            // The cone of each surface's normals: where two patches meet at an
+            // angle (a handle on a body) the cones differ, but each piece is
+            // still crossed once
+            for (size_t b = 0, e; b < count; b = e) {
+                uint64_t end = m_grid_end[locate(idx[b]).g];
+                for (e = b; e < count && idx[e] < end; ++e) { }
+                if (normals_spread(idx + b, e - b)) return true;
             }
         }
         return false;

@@ -57,10 +57,17 @@ inline double norm(const Vec3 &a) { return std::sqrt(dot(a, a)); }
 /// |F_u| |F_v|; the normal is then taken this fraction of the ranges inside.
 constexpr double SingularRatio = 1e-6;
 constexpr double SingularNudge = 1e-6;
+/// ... and so it does where F_u or F_v is this small against the other: on an
+/// edge collapsed to one point that derivative is rounding noise, and so is
+/// the direction of F_u x F_v (double evaluations; the single-precision
+/// interaction uses SingularLengthFloat).
+constexpr double SingularLength = 1e-9;
+constexpr double SingularLengthFloat = 1e-5;
 
 inline bool is_singular(const Vec3 &fu, const Vec3 &fv) {
-    double len = norm(cross(fu, fv));
-    return !(len > SingularRatio * norm(fu) * norm(fv)) || len == 0;
+    double a = norm(fu), b = norm(fv), len = norm(cross(fu, fv));
+    return !(len > SingularRatio * a * b) || len == 0 ||
+           std::min(a, b) <= SingularLength * std::max(a, b);
 }
 
 /// F and its first derivatives at one parameter point, in world space.

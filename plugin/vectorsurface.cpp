@@ -634,9 +634,12 @@ private:
                   v2 = v + dr::select(v < cv, eps_v, -eps_v);
             WorldJets K = world_jets<1>(u2, v2, surface, active);
             Vector3f N2 = dr::cross(K.fu, K.fv);
-            Mask singular = dr::squared_norm(N) <=
-                            (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
-                                dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
+            Float a2 = dr::squared_norm(J.fu), b2 = dr::squared_norm(J.fv);
+            const ScalarFloat ratio2 = (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio),
+                              length2 = (ScalarFloat) (vecsurf::SingularLengthFloat *
+                                                       vecsurf::SingularLengthFloat);
+            Mask singular = dr::squared_norm(N) <= ratio2 * a2 * b2 ||
+                            dr::minimum(a2, b2) <= length2 * dr::maximum(a2, b2);
             N = dr::select(singular, N2, N);
         }
         Float inv_len = dr::rcp(dr::norm(N));

@@ -7,10 +7,11 @@
     <default name="dist" value="13"/>
     <default name="height" value="6.5"/>
     <default name="floor" value="-1.4"/>
-    <default name="type" value="vectorsurface"/>
     <include filename="stage.xml"/>
-    <shape type="$type" id="teapot">
-        <string name="filename" value="teapot.bpt"/>
+    <shape type="vectorsurface" id="teapot">
+        <!-- data/teapot.bpt: in the vecsurf package folder, which importing vecsurf
+             (or mitsuba -a "$(python -m vecsurf plugin-dir)") puts on the file resolver -->
+        <string name="filename" value="data/teapot.bpt"/>
         <transform name="to_world">
             <rotate z="1" angle="-25"/>
             <translate z="-1.4"/>

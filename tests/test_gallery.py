@@ -20,7 +20,7 @@ import mitsuba as mi
 from conftest import ROOT, save_failure_images
 from vecsurf.cli import as_meshes
 
-SCENES = ["sphere", "ellipsoid", "torus", "mobius", "klein", "helicoid", "seashell"]
+SCENES = ["sphere", "ellipsoid", "torus", "mobius", "klein", "helicoid", "seashell", "teapot"]
 AOV = {"type": "aov", "aovs": "dd:depth,nn:sh_normal"}
 
 

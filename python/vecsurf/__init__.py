@@ -43,6 +43,11 @@ def default_scene() -> str:
     return str(PLUGIN_DIR / "scenes" / "torus.xml")
 
 
+def teapot_path() -> str:
+    """Path of Newell's teapot (32 bicubic Bezier patches, BPT layout) in the package."""
+    return str(PLUGIN_DIR / "data" / "teapot.bpt")
+
+
 def register() -> None:
     """Put the plugin folder on Mitsuba's file resolver (idempotent)."""
     import mitsuba as mi
@@ -59,4 +64,4 @@ def register() -> None:
 register()
 
 __all__ = ["PLUGIN_DIR", "CPU_VARIANTS", "plugin_dir", "plugin_path", "default_scene",
-           "register", "__version__"]
+           "teapot_path", "register", "__version__"]

@@ -5,7 +5,9 @@ alternatives a user would pick, as ratios measured side by side in one run.
 - the vector torus against a triangle mesh of the same torus (64 x 32 quads,
   4 096 triangles);
 - the tree's build time and memory at the default gamma, and the memory of a
-  mesh with the same normal accuracy.
+  mesh with the same normal accuracy;
+- Newell's teapot (32 Bezier patches in one tree) against `vectormesh`
+  tessellations of the same patches at two chord errors.
 
 Times are medians of `--repeats` renders after one warm-up render (which
 also compiles and caches Dr.Jit's kernels), all in this one process.
@@ -33,6 +35,10 @@ TORUS = {
     "u_min": 0.0, "u_max": "2*pi", "v_min": 0.0, "v_max": "2*pi",
     "R": 1.0, "r": 0.35,
 }
+
+
+#: Bounding-box diagonal of Newell's teapot (x -3..3.525, y -2..2, z 0..3.15)
+TEAPOT_DIAGONAL = 8.3
 
 
 def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35):
@@ -140,6 +146,19 @@ def run(args) -> int:
     pair("vectorsurface sphere", SPHERE, "built-in sphere", {"type": "sphere"})
     pair("vectorsurface torus", TORUS, "mesh torus 4096 tris", torus_mesh(64, 32))
 
+    # The teapot, scaled into the same frame as the torus
+    fit = {"to_world": mi.ScalarTransform4f().translate([0, 0, -0.6]) @
+           mi.ScalarTransform4f().scale(0.4)}
+    teapot = {"type": "vectorsurface", "filename": vecsurf.teapot_path(), **fit}
+    for chord in (1e-3, 1e-4):
+        mesh = {"type": "vectormesh", "filename": vecsurf.teapot_path(), **fit,
+                "chord_error": chord * TEAPOT_DIAGONAL * 0.4}
+        tris = int(tree_stats(mi.load_dict(dict(mesh)))["face_count"])
+        pair("vectorsurface teapot", teapot, f"mesh teapot {tris} tris", mesh)
+    st_teapot = tree_stats(mi.load_dict(dict(teapot)))
+    print(f"teapot tree: {st_teapot['domains']} domains, memory "
+          f"{st_teapot['tree_memory']}, build {st_teapot['build_time'].split(' (')[0]}")
+
     builds = []
     for k in range(3):
         t0 = time.perf_counter()
@@ -161,6 +180,9 @@ def run(args) -> int:
             f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
             for name, ta, tb, r in rows:
                 f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
+            f.write(f"\nTeapot tree: {st_teapot['domains']} domains, "
+                    f"{st_teapot['tree_memory']}, build {st_teapot['build_time'].split(' (')[0]}; "
+                    "the meshes' chord errors are 1e-3 and 1e-4 of the bounding-box diagonal.\n")
             f.write(f"\nTorus tree at the default gamma: build {statistics.median(builds):.3f} s, "
                     f"{st['domains']} domains, {mem} bytes; a 262 144-triangle mesh: "
                     f"{mesh_bytes} bytes (ratio {mem / mesh_bytes:.3f}).\n")
