@@ -280,10 +280,12 @@ def test_tree_lists_patches(variant_scalar):
     assert field("domains") > field("surface_leaves") + field("neighbor_leaves")
 
 
-def test_several_expression_surfaces(variant_llvm):
+@pytest.mark.parametrize("variant", ["scalar_rgb", "llvm_ad_rgb"])
+def test_several_expression_surfaces(variant):
     """Two spheres as surfaces 0 and 1 of one figure (x, y, z and x1, y1, z1):
     every ray gets the nearer sphere's closed-form hit and the right
     prim_index; si.uv lays the two side by side along u."""
+    mi.set_variant(variant)
     sph = lambda c, s="": {f"x{s}": f"a*sin(u)*cos(v) + {c}", f"y{s}": "a*sin(u)*sin(v)",  # noqa: E731
                            f"z{s}": "a*cos(u)", f"u_max{s}": "pi", f"v_max{s}": "2*pi",
                            f"u_min{s}": 0.0, f"v_min{s}": 0.0}
@@ -292,7 +294,8 @@ def test_several_expression_surfaces(variant_llvm):
     shape = scene.shapes()[0]
     assert "surfaces = 2" in str(shape)
     rng = np.random.default_rng(5)
-    o, d = random_rays(20_000, [-2.5, -1, -1], [2.5, 1, 1], rng)
+    o, d = random_rays(20_000 if variant.startswith("llvm") else 3_000, [-2.5, -1, -1],
+                       [2.5, 1, 1], rng)
     h0, t0, _ = sphere_hits(o - np.float32([-1.5, 0, 0]), d)
     h1, t1, _ = sphere_hits(o - np.float32([1.5, 0, 0]), d)
     r = trace_all(scene, o, d)
@@ -326,3 +329,20 @@ def test_bad_patch_files(variant_scalar, tmp_path):
         mi.load_dict({"type": "vectorsurface", "filename": str(tmp_path / "nope.bpt")})
     with pytest.raises(Exception, match="not both"):
         mi.load_dict({"type": "vectorsurface", "filename": str(TEAPOT), "x": "u"})
+
+
+def test_vectormesh_tessellates_patches(variant_scalar, nets):
+    """vectormesh of the patch file: (4 + 1)^2 vertices per patch at de Casteljau's
+    points of the 4 x 4 parameter grid, texture coordinates as vectorsurface's uv."""
+    mesh = mi.load_dict({"type": "vectormesh", "filename": str(TEAPOT), "u_res": 4, "v_res": 4})
+    params = mi.traverse(mesh)
+    P = np.array(params["vertex_positions"], np.float64).reshape(-1, 3)
+    UV = np.array(params["vertex_texcoords"], np.float64).reshape(-1, 2)
+    N = len(nets)
+    assert len(P) == N * 25
+    g = np.linspace(0, 1, 5)
+    U, V = np.meshgrid(g, g, indexing="ij")
+    for k in range(N):
+        ref = patch_point(nets, np.full(25, k), U.ravel(), V.ravel())[0]
+        assert np.abs(P[25 * k:25 * (k + 1)] - ref).max() <= 1e-5
+        assert np.abs(UV[25 * k:25 * (k + 1), 0] - (k + U.ravel()) / N).max() <= 1e-6
