@@ -84,8 +84,8 @@ struct TreeParameters {
 struct Node {
     int32_t first_child = -1;  ///< 8 consecutive children, or -1 for a leaf
     int32_t domain = -1;       ///< first of the leaf's Tree::domains, if it holds the surface
-    uint16_t domain_count = 0; ///< how many (one per surface of its L_surf)
-    uint16_t depth = 0;
+    uint32_t domain_count = 0; ///< how many (one per surface of its L_surf)
+    uint32_t depth = 0;
 };
 
 /// One connected piece of the surface inside a leaf: a parameter rectangle
@@ -698,7 +698,7 @@ private:
                 m_tree.nodes[task.node].first_child = first;
                 for (int b = 0; b < 8; ++b) {
                     Node child_node;
-                    child_node.depth = (uint16_t) (node.depth + 1);
+                    child_node.depth = node.depth + 1;
                     m_tree.nodes.push_back(child_node);
                     m_node_box.push_back(child_box(node_box, b));
                     Task child;

@@ -346,7 +346,7 @@ private:
         clip_box(ray, inv_d, box.expanded(m_tree.margin), ta, tb);
         if (!(ta <= tb)) return;
         if (nd.first_child < 0) {
-            for (int q = 0; nd.domain >= 0 && q < nd.domain_count; ++q) {
+            for (uint32_t q = 0; nd.domain >= 0 && q < nd.domain_count; ++q) {
                 RayD r = ray;
                 r.maxt = std::min(ray.maxt, best.t);
                 Hit h = intersect_domain(r, (uint32_t) nd.domain + q);

@@ -542,8 +542,12 @@ public:
             << "  split = " << (m_params.split == vecsurf::SplitCriterion::Extrema
                                     ? "extrema" : "extrema+normals") << "," << std::endl
             << "  neighbors = " << (m_params.neighbors ? "true" : "false") << "," << std::endl
-            << "  samples = " << s.samples << " (" << s.samples_u << " x " << s.samples_v
-            << ")," << std::endl
+            << "  samples = " << s.samples;
+        if (s.surfaces > 1)
+            oss << " (" << s.surfaces << " grids, one per surface)," << std::endl;
+        else
+            oss << " (" << s.samples_u << " x " << s.samples_v << ")," << std::endl;
+        oss
             << "  dp = " << s.dp << "," << std::endl
             << "  depth = " << s.depth << " (max_depth = " << m_params.max_depth << "),"
             << std::endl
