@@ -346,3 +346,48 @@ def test_vectormesh_tessellates_patches(variant_scalar, nets):
         ref = patch_point(nets, np.full(25, k), U.ravel(), V.ravel())[0]
         assert np.abs(P[25 * k:25 * (k + 1)] - ref).max() <= 1e-5
         assert np.abs(UV[25 * k:25 * (k + 1), 0] - (k + U.ravel()) / N).max() <= 1e-6
+
+
+@pytest.mark.parametrize("variant", ["scalar_rgb", "llvm_ad_rgb"])
+def test_patches_of_mixed_degrees(variant, tmp_path):
+    """Patches of degrees (1, 1), (2, 3), (5, 2) and (3, 3) in one file: the
+    interaction (which raises every patch to the highest degrees) and the tree
+    (which evaluates each at its own) agree with de Casteljau; rays aimed at
+    points of each patch along its normal hit them."""
+    mi.set_variant(variant)
+    rng = np.random.default_rng(11)
+    degrees = [(1, 1), (2, 3), (5, 2), (3, 3)]
+    nets, lines = [], [str(len(degrees))]
+    for k, (m, n) in enumerate(degrees):
+        i, j = np.meshgrid(np.linspace(0, 1, m + 1), np.linspace(0, 1, n + 1), indexing="ij")
+        net = np.stack([i + 2.5 * k, j, 0.3 * rng.uniform(-1, 1, i.shape)], axis=-1)
+        nets.append(net)
+        lines.append(f"{m} {n}")
+        lines += [" ".join(repr(float(x)) for x in net[a, b])  # a row runs along u
+                  for b in range(n + 1) for a in range(m + 1)]
+    path = tmp_path / "mixed.bpt"
+    path.write_text("\n".join(lines) + "\n")
+    scene = mi.load_dict({"type": "scene", "s": {"type": "vectorsurface", "filename": str(path)}})
+    shape = scene.shapes()[0]
+    N = len(degrees)
+    u, v = rng.uniform(0.05, 0.95, (2, 200))
+    for k, net in enumerate(nets):
+        uv = np.stack([(k + u) / N, v], 1).astype(np.float32)
+        uu = uv[:, 0].astype(np.float64) * N - k
+        vv = uv[:, 1].astype(np.float64)
+        rows, rows_v = de_casteljau(np.broadcast_to(net, (len(uu),) + net.shape),
+                                    np.repeat(vv[:, None], net.shape[0], 1))
+        p, fu = de_casteljau(rows, uu)
+        fv, _ = de_casteljau(rows_v, uu)
+        si = interactions(shape, uv)
+        assert (si["prim_index"] == k).all()
+        assert np.abs(si["p"] - p).max() <= 1e-5
+        assert np.abs(si["dp_du"] / N - fu).max() <= 1e-4 * (1 + np.abs(fu).max())
+        assert np.abs(si["dp_dv"] - fv).max() <= 1e-4 * (1 + np.abs(fv).max())
+        nrm = np.cross(fu, fv)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        o = (p + 0.5 * nrm).astype(np.float32)
+        r = trace_all(scene, o, (-nrm).astype(np.float32))
+        assert r["valid"].all()
+        assert np.abs(r["t"] - 0.5).max() <= 1e-4
+        assert (r["prim"] == k).all()
