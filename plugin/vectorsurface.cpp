@@ -1,11 +1,13 @@
 #include <mitsuba/core/fwd.h>
 #include <mitsuba/core/properties.h>
 #include <mitsuba/core/transform.h>
+#include <mitsuba/core/distr_1d.h>
 #include <mitsuba/core/util.h>
 #include <mitsuba/render/fwd.h>
 #include <mitsuba/render/interaction.h>
 #include <mitsuba/render/shape.h>
 
+#include "area_sampling.h"
 #include "domain_iteration.h"
 #include "surface_properties.h"
 
@@ -95,6 +97,13 @@ iteration solves o + t d = F(u, v).
    - Object to world transformation: any affine map, non-uniform scales and shears
      included. The tree is built in world space. (Default: none)
    - |exposed|
+
+As an area light (``<emitter type="area"/>`` inside the shape) it works with every
+integrator: positions are sampled by area from a table of 64 x 64 parameter cells
+weighted by their areas (the cells ``surface_area()`` integrates), uniform in (u, v)
+inside a cell; ``pdf_position`` reads ``uv``, which every interaction fills; a
+textured radiance samples through ``eval_parameterization``. Only a shape with an
+emitter builds the table; ``str(shape)`` says whether it has one.
 
 The hit carries (u, v) in ``prim_uv``; ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
 F_u x F_v normalized, ``dp_du``/``dp_dv`` are the derivatives with respect to that
@@ -228,7 +237,10 @@ public:
         }
         m_min_distance_used = m_tree.stats.min_distance;
         m_iteration = std::make_unique<vecsurf::DomainIteration>(m_surface, m_tree);
-        m_surface_area = integrate_area();
+        m_area_cells = vecsurf::integrate_cell_areas(m_surface);
+        m_surface_area = m_area_cells.total;
+        if (this->is_emitter())
+            build_area_sampling();
         m_has_singular = find_singular();
         // The parameter ranges as floats that lie inside them
         auto inside = [](double lo, double hi, ScalarFloat &flo, ScalarFloat &fhi) {
@@ -252,27 +264,6 @@ public:
         if (!(d > 0) || !std::isfinite(d))
             throw vecsurf::TreeError("the bounding box of the surface is degenerate or infinite");
         return d;
-    }
-
-    /// Surface area by 4-point Gauss-Legendre on a 64 x 64 grid of cells.
-    double integrate_area() const {
-        const int C = 64;
-        const double x[4] = { -0.8611363115940526, -0.3399810435848563,
-                              0.3399810435848563, 0.8611363115940526 };
-        const double w[4] = { 0.3478548451374538, 0.6521451548625461,
-                              0.6521451548625461, 0.3478548451374538 };
-        double du = (m_surface.u_max - m_surface.u_min) / C,
-               dv = (m_surface.v_max - m_surface.v_min) / C, area = 0;
-        for (int i = 0; i < C; ++i)
-            for (int j = 0; j < C; ++j)
-                for (int a = 0; a < 4; ++a)
-                    for (int b = 0; b < 4; ++b) {
-                        double u = m_surface.u_min + du * (i + 0.5 + 0.5 * x[a]),
-                               v = m_surface.v_min + dv * (j + 0.5 + 0.5 * x[b]);
-                        vecsurf::SurfacePoint s = m_surface.eval(u, v);
-                        area += w[a] * w[b] * vecsurf::norm(vecsurf::cross(s.fu, s.fv));
-                    }
-        return area * du * dv * 0.25;
     }
 
     /// Does F_u x F_v vanish somewhere (poles, apices, degenerate edges)?
@@ -334,6 +325,101 @@ public:
     Float surface_area() const override { return Float((ScalarFloat) m_surface_area); }
 
     bool has_flipped_normals() const override { return m_flip_normals; }
+
+    //! @}
+    // =============================================================
+
+    // =============================================================
+    //! @{ \name Sampling positions (area emitters)
+    // =============================================================
+
+    /// The table of parameter cells by area; only a shape with an emitter builds it.
+    void build_area_sampling() {
+        std::vector<ScalarFloat> pmf(m_area_cells.area.begin(), m_area_cells.area.end());
+        m_area_distr = DiscreteDistribution<Float>(pmf.data(), pmf.size());
+    }
+
+    /// The parameter cell that holds (u, v), and its normalized probability.
+    std::pair<UInt32, Float> area_cell(const Float &u, const Float &v, Mask active) const {
+        const int C = vecsurf::AreaCells::Cells;
+        auto index = [&](const Float &x, double lo, double size) {
+            return UInt32(dr::clip(dr::floor2int<Int32>((x - (ScalarFloat) lo) *
+                                                        (ScalarFloat) (1.0 / size)),
+                                   0, C - 1));
+        };
+        UInt32 cell = index(u, m_surface.u_min, m_area_cells.du) * (uint32_t) C +
+                      index(v, m_surface.v_min, m_area_cells.dv);
+        return { cell, m_area_distr.eval_pmf_normalized(cell, active) };
+    }
+
+    /// Density by area at F(u, v): the cell's probability spread uniformly over
+    /// its (u, v) rectangle, divided by the area element |F_u x F_v|.
+    Float area_density(const Float &cell_pmf, const Vector3f &fu, const Vector3f &fv) const {
+        Float jacobian = dr::norm(dr::cross(fu, fv)) *
+                         (ScalarFloat) (m_area_cells.du * m_area_cells.dv);
+        // At a pole the element vanishes: no finite density, and no sample lands there
+        return dr::select(jacobian > 0.f, cell_pmf / jacobian, 0.f);
+    }
+
+    void require_area_sampling() const {
+        if (m_area_distr.empty())
+            Throw("vectorsurface: positions are sampled only on a shape that carries an "
+                  "emitter (<emitter type=\"area\"/> inside the shape)");
+    }
+
+    PositionSample3f sample_position(Float time, const Point2f &sample,
+                                     Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        require_area_sampling();
+        const uint32_t C = vecsurf::AreaCells::Cells;
+        auto [cell, sx, cell_pmf] = m_area_distr.sample_reuse_pmf(sample.x(), active);
+        UInt32 i = cell / C, j = cell - i * C;
+        Float u = dr::clip((ScalarFloat) m_surface.u_min +
+                               (Float(i) + dr::clip(sx, 0.f, 1.f)) * (ScalarFloat) m_area_cells.du,
+                           m_u_lo, m_u_hi),
+              v = dr::clip((ScalarFloat) m_surface.v_min +
+                               (Float(j) + sample.y()) * (ScalarFloat) m_area_cells.dv,
+                           m_v_lo, m_v_hi);
+        WorldJets J = world_jets<1>(u, v);
+        Vector3f N = normal_direction(u, v, J);
+
+        PositionSample3f ps = dr::zeros<PositionSample3f>();
+        ps.p = J.p;
+        ps.n = Normal3f(N * dr::rcp(dr::norm(N)));
+        if (m_flip_normals)
+            ps.n = -ps.n;
+        ps.uv = to_uv(u, v);
+        ps.time = time;
+        ps.pdf = area_density(cell_pmf, J.fu, J.fv);
+        ps.delta = false;
+        return ps;
+    }
+
+    /// Reads ps.uv, which the interaction always fills.
+    Float pdf_position(const PositionSample3f &ps, Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        require_area_sampling();
+        auto [u, v] = from_uv(ps.uv);
+        Float cell_pmf = area_cell(u, v, active).second;
+        WorldJets J = world_jets<1>(u, v);
+        return dr::select(active, area_density(cell_pmf, J.fu, J.fv), 0.f);
+    }
+
+    /// The interaction at uv in [0, 1]^2 (textured area lights sample through it).
+    SurfaceInteraction3f eval_parameterization(const Point2f &uv, uint32_t ray_flags,
+                                               Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        PreliminaryIntersection3f pi = dr::zeros<PreliminaryIntersection3f>();
+        pi.t = 0.f;
+        auto [u, v] = from_uv(uv);
+        pi.prim_uv = Point2f(u, v);
+        pi.shape = this;
+        active &= dr::all((uv >= 0.f) && (uv <= 1.f));
+        SurfaceInteraction3f si = compute_surface_interaction(dr::zeros<Ray3f>(), pi, ray_flags, 0, active);
+        Ray3f ray(si.p + si.n, -si.n, 0.f, Wavelength(0.f));
+        si.finalize_surface_interaction(pi, ray, ray_flags, active);
+        return si;
+    }
 
     //! @}
     // =============================================================
@@ -414,22 +500,7 @@ public:
               v = dr::clip(pi.prim_uv.y(), m_v_lo, m_v_hi);
         WorldJets J = need_dn ? world_jets<2>(u, v) : world_jets<1>(u, v);
 
-        Vector3f N = dr::cross(J.fu, J.fv);
-        if (m_has_singular) {
-            // Where F_u x F_v vanishes (a pole), take the normal a hair inside
-            Float eps_u = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.u_max - m_surface.u_min)),
-                  eps_v = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.v_max - m_surface.v_min));
-            Float cu = (ScalarFloat) (0.5 * (m_surface.u_min + m_surface.u_max)),
-                  cv = (ScalarFloat) (0.5 * (m_surface.v_min + m_surface.v_max));
-            Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
-                  v2 = v + dr::select(v < cv, eps_v, -eps_v);
-            WorldJets K = world_jets<1>(u2, v2);
-            Vector3f N2 = dr::cross(K.fu, K.fv);
-            Mask singular = dr::squared_norm(N) <=
-                            (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
-                                dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
-            N = dr::select(singular, N2, N);
-        }
+        Vector3f N = normal_direction(u, v, J);
         Float inv_len = dr::rcp(dr::norm(N));
         Normal3f n(N * inv_len);
         if (m_flip_normals)
@@ -443,8 +514,7 @@ public:
         si.p = J.p;
         si.n = n;
         si.sh_frame.n = n;
-        si.uv = Point2f((u - (ScalarFloat) m_surface.u_min) / su,
-                        (v - (ScalarFloat) m_surface.v_min) / sv);
+        si.uv = to_uv(u, v);
         si.dp_du = J.fu * su;
         si.dp_dv = J.fv * sv;
         if (need_dn) {
@@ -503,6 +573,11 @@ public:
             << ", neighbours " << s.stage_seconds[5] << ")," << std::endl
             << "  tree_memory = " << s.memory_bytes << " bytes," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
+            << "  area_sampling = "
+            << (m_area_distr.empty() ? std::string("none (not an emitter)")
+                                     : "table of " + std::to_string(m_area_distr.size()) +
+                                           " parameter cells")
+            << "," << std::endl
 #if defined(VECSURF_COUNTERS)
             << "  counters = packets " << vecsurf::counters.packets << " lanes "
             << vecsurf::counters.lanes << " domains " << vecsurf::counters.domains
@@ -548,6 +623,45 @@ private:
             w.fvv = M * Vector3f(out[0].vv, out[1].vv, out[2].vv);
         }
         return w;
+    }
+
+    /// (u, v) mapped to [0, 1]^2: the shape's uv.
+    Point2f to_uv(const Float &u, const Float &v) const {
+        return Point2f((u - (ScalarFloat) m_surface.u_min) *
+                           (ScalarFloat) (1.0 / (m_surface.u_max - m_surface.u_min)),
+                       (v - (ScalarFloat) m_surface.v_min) *
+                           (ScalarFloat) (1.0 / (m_surface.v_max - m_surface.v_min)));
+    }
+
+    /// The inverse of to_uv, inside the parameter ranges.
+    std::pair<Float, Float> from_uv(const Point2f &uv) const {
+        return { dr::clip((ScalarFloat) m_surface.u_min +
+                              uv.x() * (ScalarFloat) (m_surface.u_max - m_surface.u_min),
+                          m_u_lo, m_u_hi),
+                 dr::clip((ScalarFloat) m_surface.v_min +
+                              uv.y() * (ScalarFloat) (m_surface.v_max - m_surface.v_min),
+                          m_v_lo, m_v_hi) };
+    }
+
+    /// F_u x F_v (not normalized); where it vanishes (a pole), the one a hair inside.
+    Vector3f normal_direction(const Float &u, const Float &v, const WorldJets &J) const {
+        Vector3f N = dr::cross(J.fu, J.fv);
+        if (!m_has_singular)
+            return N;
+        // Where F_u x F_v vanishes (a pole), take the normal a hair inside
+        Float eps_u = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.u_max - m_surface.u_min)),
+              eps_v = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.v_max - m_surface.v_min));
+        Float cu = (ScalarFloat) (0.5 * (m_surface.u_min + m_surface.u_max)),
+              cv = (ScalarFloat) (0.5 * (m_surface.v_min + m_surface.v_max));
+        Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
+              v2 = v + dr::select(v < cv, eps_v, -eps_v);
+        WorldJets K = world_jets<1>(u2, v2);
+        Vector3f N2 = dr::cross(K.fu, K.fv);
+        Mask singular = dr::squared_norm(N) <=
+                        (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
+                            dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
+        N = dr::select(singular, N2, N);
+        return N;
     }
 
     template <typename Ray3fP> static vecsurf::RayD to_double(const Ray3fP &ray, size_t i) {
@@ -640,6 +754,8 @@ private:
     std::unique_ptr<vecsurf::DomainIteration> m_iteration;
     std::string m_expr[3];
     double m_surface_area = 0;
+    vecsurf::AreaCells m_area_cells;
+    DiscreteDistribution<Float> m_area_distr;  ///< empty unless the shape emits
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;
     bool m_has_singular = false;
