@@ -62,6 +62,14 @@ iteration solves o + t d = F(u, v).
      classified. (Default: the diagonal of the surface's bounding box, raised
      where needed so that the sampling takes at most 2^21 = 2 097 152 samples)
 
+ * - accuracy_source
+   - |string|
+   - Set by the package's loaders (``vecsurf.load_file``, ``vecsurf.load_dict``) when
+     they derive ``gamma`` and/or ``min_distance`` from the scene's sensors: says where
+     the values came from, in ``str(shape)``. A derived ``min_distance`` is raised,
+     like the default, where the sampling would need more than 2^21 samples.
+     (Default: empty, the values are the user's or the defaults above)
+
  * - max_depth
    - |int|
    - Deepest level of the octree, 1 to 20. Domains around singular points (a pole,
@@ -218,6 +226,7 @@ public:
         if (max_samples < 9)
             Throw("vectorsurface: 'max_samples' must be at least 9 (it is %d)", max_samples);
         m_params.max_samples = (uint64_t) max_samples;
+        m_accuracy_source = props.get<std::string>("accuracy_source", "");
     }
 
     /// Build the classification tree for the current to_world.
@@ -230,6 +239,8 @@ public:
             if (!m_explicit_min_distance) {
                 params.min_distance = bbox_diagonal_estimate();
                 params.default_sample_budget = DefaultSampleBudget;
+            } else if (!m_accuracy_source.empty()) {
+                params.default_sample_budget = DefaultSampleBudget;  // derived, not asked for
             }
             m_tree = vecsurf::TreeBuilder(m_surface, params).build();
         } catch (const vecsurf::TreeError &e) {
@@ -550,8 +561,13 @@ public:
             << (m_surface.wrap_v ? " (wraps)" : "") << "," << std::endl
             << "  gamma = " << m_params.gamma << "," << std::endl
             << "  min_distance = " << m_min_distance_used
-            << (m_explicit_min_distance ? "" : " (default)") << ","
-            << std::endl
+            << (m_explicit_min_distance ? "" : " (default)")
+            << (m_explicit_min_distance && m_min_distance_used > m_params.min_distance
+                    ? " (raised from " + std::to_string(m_params.min_distance) +
+                          " to fit the sample budget)"
+                    : "")
+            << "," << std::endl
+            << accuracy_string()
             << "  split = " << (m_params.split == vecsurf::SplitCriterion::Extrema
                                     ? "extrema" : "extrema+normals") << "," << std::endl
             << "  neighbors = " << (m_params.neighbors ? "true" : "false") << "," << std::endl
@@ -664,6 +680,19 @@ private:
         return N;
     }
 
+    /// The source of gamma and min_distance, and the surface's world bounds
+    /// (on a 65 x 65 grid: what the package's loader measures viewing distances to).
+    std::string accuracy_string() const {
+        std::ostringstream oss;
+        if (!m_accuracy_source.empty())
+            oss << "  accuracy_source = \"" << m_accuracy_source << "\"," << std::endl;
+        vecsurf::Vec3 lo, hi;
+        if (m_surface.grid_bounds(65, lo, hi))
+            oss << "  surface_bounds = [" << lo.x << ", " << lo.y << ", " << lo.z << "] - ["
+                << hi.x << ", " << hi.y << ", " << hi.z << "]," << std::endl;
+        return oss.str();
+    }
+
     template <typename Ray3fP> static vecsurf::RayD to_double(const Ray3fP &ray, size_t i) {
         vecsurf::RayD r;
         for (int a = 0; a < 3; ++a) {
@@ -758,6 +787,7 @@ private:
     DiscreteDistribution<Float> m_area_distr;  ///< empty unless the shape emits
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;
+    std::string m_accuracy_source;  ///< where gamma and min_distance came from
     bool m_has_singular = false;
     bool m_flip_normals = false;
     ScalarFloat m_u_lo = 0, m_u_hi = 1, m_v_lo = 0, m_v_hi = 1;

@@ -27,6 +27,17 @@ TORUS = {
     "R": 1.0, "r": 0.35,
 }
 
+# The same torus as a scene file holding only it
+TORUS_XML = """<scene version="3.0.0">
+    <shape type="vectorsurface">
+        <string name="x" value="(R + r*cos(v)) * cos(u)"/>
+        <string name="y" value="(R + r*cos(v)) * sin(u)"/>
+        <string name="z" value="r*sin(v)"/>
+        <string name="u_max" value="2*pi"/> <string name="v_max" value="2*pi"/>
+        <float name="R" value="1"/> <float name="r" value="0.35"/>
+    </shape>
+</scene>"""
+
 # Latitude-longitude sphere of radius `a` (poles at u = 0 and u = pi); with
 # this order of u and v, F_u x F_v points outwards
 SPHERE = {

@@ -14,7 +14,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from conftest import SPHERE, TORUS, angle_between, mi_rays, random_rays, torus_distance, torus_hits, torus_normal
+from conftest import SPHERE, TORUS, TORUS_XML, angle_between, mi_rays, random_rays, torus_distance, torus_hits, torus_normal
 
 
 def mesh(shape, **kw):
@@ -113,15 +113,7 @@ def test_swapping_the_type_is_all_it_takes(variant_scalar):
 
 def test_tessellate_command(tmp_path):
     xml = tmp_path / "torus.xml"
-    xml.write_text("""<scene version="3.0.0">
-        <shape type="vectorsurface">
-            <string name="x" value="(R + r*cos(v)) * cos(u)"/>
-            <string name="y" value="(R + r*cos(v)) * sin(u)"/>
-            <string name="z" value="r*sin(v)"/>
-            <string name="u_max" value="2*pi"/> <string name="v_max" value="2*pi"/>
-            <float name="R" value="1"/> <float name="r" value="0.35"/>
-        </shape>
-    </scene>""")
+    xml.write_text(TORUS_XML)
     out = tmp_path / "torus.ply"
     r = subprocess.run([sys.executable, "-m", "vecsurf", "tessellate", str(xml), "-o", str(out),
                         "--res", "20", "10"], capture_output=True, text=True, timeout=300)

@@ -8,6 +8,11 @@ the import::
     import vecsurf
     mi.set_variant("llvm_ad_rgb")
     scene = mi.load_file(vecsurf.default_scene())
+
+``vecsurf.load_file`` and ``vecsurf.load_dict`` load a scene like Mitsuba's
+functions of the same names, and give every vectorsurface that lacks ``gamma``
+or ``min_distance`` the values its scene's sensors call for (see
+``vecsurf.accuracy``).
 """
 
 from __future__ import annotations
@@ -58,5 +63,7 @@ def register() -> None:
 
 register()
 
+from .accuracy import load_dict, load_file  # noqa: E402  (needs the plugin folder)
+
 __all__ = ["PLUGIN_DIR", "CPU_VARIANTS", "plugin_dir", "plugin_path", "default_scene",
-           "register", "__version__"]
+           "register", "load_file", "load_dict", "__version__"]

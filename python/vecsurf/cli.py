@@ -68,9 +68,11 @@ def cmd_render(args) -> int:
         params["spp"] = str(args.spp)
     if args.res is not None:
         params["resx"], params["resy"] = str(args.res[0]), str(args.res[1])
+    _log_to_stdout()
     t0 = time.perf_counter()
     try:
-        scene = mi.load_file(str(scene_path), **params)
+        # gamma and min_distance a vectorsurface lacks come from the scene's sensors
+        scene = vecsurf.load_file(str(scene_path), **params)
     except Exception as e:  # Mitsuba reports parse and plugin errors as RuntimeError
         print(f"vecsurf: could not load {scene_path}:\n{e}", file=sys.stderr)
         return 2
@@ -90,9 +92,21 @@ def cmd_render(args) -> int:
     return 0
 
 
+def _log_to_stdout() -> None:
+    """Show the package's log lines (the accuracy derived for each surface)."""
+    import logging
+
+    logger = logging.getLogger("vecsurf")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stdout)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+
+
 def _summary(shape) -> str:
     s = str(shape)
-    keep = ("samples", "depth", "surface_leaves", "neighbor_leaves", "max_depth_leaves",
+    keep = ("gamma", "min_distance", "samples", "depth", "surface_leaves", "neighbor_leaves", "max_depth_leaves",
             "build_time", "tree_memory")
     lines = [ln.strip().rstrip(",") for ln in s.splitlines()
              if ln.strip().split(" ")[0] in keep]
@@ -159,7 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("plugin-dir", help="print the folder to pass to `mitsuba -a`")
     s.set_defaults(func=cmd_plugin_dir)
 
-    s = sub.add_parser("render", help="render a scene (default: the bundled torus) to EXR and PNG")
+    s = sub.add_parser("render", help="render a scene (default: the bundled torus) to EXR and PNG",
+                       description="Render a scene to EXR and PNG. A vectorsurface without "
+                       "gamma or min_distance gets them from the scene's sensors: L_min the "
+                       "closest sensor's distance to its bounding box, gamma the angle of one "
+                       "pixel (see docs/accuracy.md).")
     s.add_argument("scene", nargs="?", help="scene XML (default: the bundled torus scene)")
     s.add_argument("-o", "--output", default="torus.exr",
                    help="output file; the PNG is written beside it (default: torus.exr)")
