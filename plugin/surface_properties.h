@@ -19,7 +19,7 @@ inline bool vecsurf_reserved(std::string_view name) {
         "x", "y", "z", "u_min", "u_max", "v_min", "v_max", "flip_normals", "to_world",
         // vectorsurface's classification tree
         "gamma", "min_distance", "max_depth", "neighbors", "split", "max_normal_angle",
-        "max_samples",
+        "max_samples", "accuracy_source", "compute_all",
         // vectormesh's tessellation
         "u_res", "v_res", "chord_error", "max_triangles"
     };

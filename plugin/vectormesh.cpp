@@ -27,7 +27,7 @@ Mitsuba ``Mesh``: a reference for image comparisons, and a mesh to export
    - (as vectorsurface)
    - The surface, exactly as for ``vectorsurface``. Its tree parameters (``gamma``,
      ``min_distance``, ``max_depth``, ``neighbors``, ``split``, ``max_normal_angle``,
-     ``max_samples``) are accepted and ignored.
+     ``max_samples``, ``accuracy_source``, ``compute_all``) are accepted and ignored.
 
  * - u_res, v_res
    - |int|
@@ -73,7 +73,8 @@ public:
         s.detect_wrap();
         // vectorsurface's tree parameters: accepted, so that a scene can swap types
         for (const char *name : { "gamma", "min_distance", "max_depth", "neighbors", "split",
-                                  "max_normal_angle", "max_samples" })
+                                  "max_normal_angle", "max_samples", "accuracy_source",
+                                  "compute_all" })
             props.mark_queried(name);
         bool flip = props.get<bool>("flip_normals", false);
         m_name = props.id().empty() ? std::string("vectormesh") : std::string(props.id());

@@ -100,6 +100,12 @@ iteration solves o + t d = F(u, v).
    - |bool|
    - Flip the normal F_u x F_v. (Default: |false|)
 
+ * - compute_all
+   - |bool|
+   - For benchmarks: fill every field of the interaction (``dp_du``, ``dp_dv``,
+     ``dn_du``, ``dn_dv`` from second derivatives) whatever the ray flags ask for.
+     Normally only what they ask for is computed. (Default: |false|)
+
  * - to_world
    - |transform|
    - Object to world transformation: any affine map, non-uniform scales and shears
@@ -115,7 +121,8 @@ emitter builds the table; ``str(shape)`` says whether it has one.
 
 The hit carries (u, v) in ``prim_uv``; ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
 F_u x F_v normalized, ``dp_du``/``dp_dv`` are the derivatives with respect to that
-``uv``, and ``dn_du``/``dn_dv`` come from exact second derivatives when the ray
+``uv`` (``dp_du``/``dp_dv`` only when the ray flags ask for them or for a shading
+frame), and ``dn_du``/``dn_dv`` come from exact second derivatives when the ray
 flags ask for them. Each leaf domain that holds the surface is one primitive of the
 scene's Embree BVH. In the ``llvm_*`` variants a direct call of
 ``shape.ray_intersect_preliminary(ray)`` walks the whole classification tree and
@@ -181,6 +188,7 @@ public:
                   "scalar_spectral_polarized.");
 
         m_flip_normals = props.get<bool>("flip_normals", false);
+        m_compute_all = props.get<bool>("compute_all", false);
         m_surface = read_surface(props, "vectorsurface", m_expr);
         read_tree_parameters(props);
         m_explicit_min_distance = props.has_property("min_distance");
@@ -502,8 +510,12 @@ public:
         if (!m_is_instance && recursion_depth > 0)
             return dr::zeros<SurfaceInteraction3f>();
 
-        bool need_dn = has_flag(ray_flags, RayFlags::dNSdUV) ||
+        // Only what the flags ask for (uv always: pdf_position reads it);
+        // compute_all is for benchmarks that measure what this saves
+        bool need_dn = m_compute_all || has_flag(ray_flags, RayFlags::dNSdUV) ||
                        has_flag(ray_flags, RayFlags::dNGdUV);
+        bool need_dp = need_dn || has_flag(ray_flags, RayFlags::dPdUV) ||
+                       has_flag(ray_flags, RayFlags::ShadingFrame);  // built from dp_du
 
         // prim_uv travels in single precision: rounding may carry it past the
         // end of a range (float(pi) > pi), where F_u x F_v can turn around
@@ -526,8 +538,10 @@ public:
         si.n = n;
         si.sh_frame.n = n;
         si.uv = to_uv(u, v);
-        si.dp_du = J.fu * su;
-        si.dp_dv = J.fv * sv;
+        if (need_dp) {
+            si.dp_du = J.fu * su;
+            si.dp_dv = J.fv * sv;
+        }
         if (need_dn) {
             // Weingarten: d(N/|N|) = (dN - n (n . dN)) / |N|, with dN from F_uu, F_uv, F_vv
             Vector3f n_raw = N * inv_len;
@@ -664,6 +678,13 @@ private:
         Vector3f N = dr::cross(J.fu, J.fv);
         if (!m_has_singular)
             return N;
+        Mask singular = dr::squared_norm(N) <=
+                        (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
+                            dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
+        if constexpr (!dr::is_jit_v<Float>) {
+            if (dr::none(singular))
+                return N;  // one ray at a time: evaluate F again only at a pole
+        }
         // Where F_u x F_v vanishes (a pole), take the normal a hair inside
         Float eps_u = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.u_max - m_surface.u_min)),
               eps_v = (ScalarFloat) (vecsurf::SingularNudge * (m_surface.v_max - m_surface.v_min));
@@ -672,12 +693,7 @@ private:
         Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
               v2 = v + dr::select(v < cv, eps_v, -eps_v);
         WorldJets K = world_jets<1>(u2, v2);
-        Vector3f N2 = dr::cross(K.fu, K.fv);
-        Mask singular = dr::squared_norm(N) <=
-                        (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio) *
-                            dr::squared_norm(J.fu) * dr::squared_norm(J.fv);
-        N = dr::select(singular, N2, N);
-        return N;
+        return dr::select(singular, dr::cross(K.fu, K.fv), N);
     }
 
     /// The source of gamma and min_distance, and the surface's world bounds
@@ -790,6 +806,7 @@ private:
     std::string m_accuracy_source;  ///< where gamma and min_distance came from
     bool m_has_singular = false;
     bool m_flip_normals = false;
+    bool m_compute_all = false;  ///< fill every field whatever the ray flags ask
     ScalarFloat m_u_lo = 0, m_u_hi = 1, m_v_lo = 0, m_v_hi = 1;
 
     MI_TRAVERSE_CB(Base)

@@ -7,6 +7,12 @@ alternatives a user would pick, as ratios measured side by side in one run.
 - the tree's build time and memory at the default gamma, and the memory of a
   mesh with the same normal accuracy.
 
+With `--on-demand`: the cost of computing interaction fields nobody asked
+for. The vector torus in a diffuse, untextured scene and in a textured,
+normal-mapped one, each rendered as is (the interaction fills only what the
+ray flags ask for) and with `compute_all` (every field, second derivatives
+included, as if every ray asked for everything).
+
 Times are medians of `--repeats` renders after one warm-up render (which
 also compiles and caches Dr.Jit's kernels), all in this one process.
 """
@@ -100,6 +106,27 @@ def time_render(scene, repeats: int) -> float:
     return statistics.median(times)
 
 
+def time_alternating(scene_a, scene_b, repeats: int) -> tuple[float, float, float]:
+    """Median times of two scenes rendered in turns, and the median of the
+    per-turn ratios (a load on the machine that comes and goes hits both)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    def once(scene, seed):
+        t0 = time.perf_counter()
+        dr.eval(mi.render(scene, seed=seed))
+        dr.sync_thread()
+        return time.perf_counter() - t0
+
+    once(scene_a, 0), once(scene_b, 0)  # warm-up: traces and compiles the kernels
+    ta, tb = [], []
+    for k in range(repeats):
+        ta.append(once(scene_a, k + 1))
+        tb.append(once(scene_b, k + 1))
+    return (statistics.median(ta), statistics.median(tb),
+            statistics.median(a / b for a, b in zip(ta, tb)))
+
+
 def tree_stats(shape) -> dict:
     out = {}
     for line in str(shape).splitlines():
@@ -123,9 +150,99 @@ def machine() -> str:
     return f"{os.cpu_count()} cores, {cpu}"
 
 
+def textured(shape: dict) -> dict:
+    """The shape with a checkerboard bitmap under a bumpy normal map."""
+    import mitsuba as mi
+
+    n = 256
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    checker = ((np.floor(16 * x) + np.floor(8 * y)) % 2)[..., None] * [0.6, 0.3, 0.1] + 0.2
+    k = 2 * np.pi * 24
+    normal = np.stack([0.3 * np.cos(k * x), 0.3 * np.cos(k * y), np.ones_like(x)], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return dict(shape, bsdf={
+        "type": "normalmap",
+        "normalmap": {"type": "bitmap", "raw": True,
+                      "bitmap": mi.Bitmap((0.5 * normal + 0.5).astype(np.float32))},
+        "bsdf": {"type": "diffuse", "reflectance": {
+            "type": "bitmap", "bitmap": mi.Bitmap(checker.astype(np.float32))}},
+    })
+
+
+def time_interaction(shape: dict, flags, n: int, repeats: int) -> float:
+    """Median time of compute_surface_interaction alone, every field
+    evaluated, for n camera rays that hit the shape (llvm variants)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    scene = mi.load_dict({"type": "scene", "shape": shape})
+    side = int(np.sqrt(n))
+    x, y = np.meshgrid(np.linspace(-0.6, 0.6, side), np.linspace(-0.6, 0.6, side))
+    d = np.stack([x.ravel(), np.ones(x.size), y.ravel() - 0.45], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ray = mi.Ray3f(mi.Point3f(0, -4.5, 2.2), mi.Vector3f(*[mi.Float(d[:, i]) for i in range(3)]))
+    pi = scene.ray_intersect_preliminary(ray, coherent=True)
+    dr.eval(pi)
+    dr.sync_thread()
+    times = []
+    for k in range(repeats + 1):  # the first compiles the kernel
+        t0 = time.perf_counter()
+        si = pi.compute_surface_interaction(ray, int(flags))
+        dr.eval(si)
+        dr.sync_thread()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times[1:])
+
+
+def run_on_demand(args) -> int:
+    import mitsuba as mi
+
+    res, spp, rep = args.res, args.spp, args.repeats
+    print(f"vecsurf bench --on-demand: {mi.variant()}, path depth 3, {res}x{res}, {spp} spp, "
+          f"median of {rep}; {machine()}")
+    rows = []
+    diffuse = dict(TORUS, bsdf={"type": "diffuse"})
+    for name, shape in (("diffuse, untextured", diffuse), ("textured, normal-mapped", textured(TORUS))):
+        t_need, t_all, ratio = time_alternating(
+            scene_with(shape, res, spp), scene_with(dict(shape, compute_all=True), res, spp), rep)
+        rows.append((name, t_need, t_all, ratio))
+        print(f"{name:26s} on demand {t_need:7.3f} s   compute_all {t_all:7.3f} s   "
+              f"ratio {ratio:5.2f}")
+    inter = []
+    if mi.variant().startswith("llvm"):
+        F = mi.RayFlags
+        n = 1 << 20
+        for label, flags, extra in (
+                ("Minimal (p, n, uv)", F.Minimal, {}),
+                ("All (+ dp_du, dp_dv, shading frame): what integrators ask", F.All, {}),
+                ("All + dNSdUV + dNGdUV (+ second derivatives)", F.All | F.dNSdUV | F.dNGdUV, {}),
+                ("Minimal with compute_all", F.Minimal, {"compute_all": True})):
+            t = time_interaction(dict(TORUS, **extra), flags, n, rep)
+            inter.append((label, t))
+            print(f"interaction alone, {n} hits, {label:60s} {t:7.4f} s")
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write(f"Measured by `python -m vecsurf bench --on-demand --variant {mi.variant()}` "
+                    f"(path depth 3, {res}x{res}, {spp} spp, median of {rep} after a warm-up; "
+                    f"{machine()}; the two renders of a scene alternate, the ratio is the median of "
+                    "the per-turn ratios).\n\n")
+            f.write("| scene | on demand (s) | compute_all (s) | ratio |\n|---|---|---|---|\n")
+            for name, a, b, r in rows:
+                f.write(f"| {name} | {a:.3f} | {b:.3f} | {r:.2f} |\n")
+            if inter:
+                f.write("\n`compute_surface_interaction` alone (every field of the result "
+                        "evaluated, the preliminary intersections computed before):\n\n"
+                        "| ray flags | time (s) | against Minimal |\n|---|---|---|\n")
+                for label, t in inter:
+                    f.write(f"| {label} | {t:.4f} | {t / inter[0][1]:.2f} |\n")
+    return 0
+
+
 def run(args) -> int:
     import mitsuba as mi
 
+    if getattr(args, "on_demand", False):
+        return run_on_demand(args)
     res, spp, rep = args.res, args.spp, args.repeats
     rows = []
 

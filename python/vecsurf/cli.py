@@ -208,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--spp", type=int, default=16, help="samples per pixel (default: 16)")
     s.add_argument("--repeats", type=int, default=5, help="timed repetitions (default: 5)")
     s.add_argument("--output", help="also write the results as Markdown to this file")
+    s.add_argument("--on-demand", action="store_true",
+                   help="instead: diffuse and textured, normal-mapped scenes rendered with the "
+                   "interaction computed on demand against compute_all (every field always)")
     s.set_defaults(func=cmd_bench)
     return p
 
