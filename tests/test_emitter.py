@@ -145,11 +145,9 @@ INTEGRATORS = [{"type": "path", "max_depth": 3}, {"type": "direct"},
                {"type": "ptracer", "max_depth": 3}]
 
 
-@pytest.mark.parametrize("variant,integrator",
-                         [("llvm_ad_rgb", i) for i in INTEGRATORS] +
-                         [("scalar_rgb", INTEGRATORS[1])],
-                         ids=["llvm-path", "llvm-direct", "llvm-ptracer", "scalar-direct"])
-def test_lit_by_vectorsurface_matches_vectormesh(variant, integrator):
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "scalar_rgb"])
+@pytest.mark.parametrize("integrator", INTEGRATORS, ids=[i["type"] for i in INTEGRATORS])
+def test_lit_by_vectorsurface_matches_vectormesh(integrator, variant):
     """The mesh (chord error 2e-4, a fortieth of a pixel here) differs from the
     surface by far less than the noise; the particle tracer samples different
     points of the two emitters, so its renders are independent. Compared on
