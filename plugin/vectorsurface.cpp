@@ -358,8 +358,8 @@ public:
         m_area_distr = DiscreteDistribution<Float>(pmf.data(), pmf.size());
     }
 
-    /// The parameter cell that holds (u, v), and its normalized probability.
-    std::pair<UInt32, Float> area_cell(const Float &u, const Float &v, Mask active) const {
+    /// The normalized probability of the parameter cell that holds (u, v).
+    Float cell_probability(const Float &u, const Float &v, Mask active) const {
         const int C = vecsurf::AreaCells::Cells;
         auto index = [&](const Float &x, double lo, double size) {
             return UInt32(dr::clip(dr::floor2int<Int32>((x - (ScalarFloat) lo) *
@@ -368,7 +368,7 @@ public:
         };
         UInt32 cell = index(u, m_surface.u_min, m_area_cells.du) * (uint32_t) C +
                       index(v, m_surface.v_min, m_area_cells.dv);
-        return { cell, m_area_distr.eval_pmf_normalized(cell, active) };
+        return m_area_distr.eval_pmf_normalized(cell, active);
     }
 
     /// Density by area at F(u, v): the cell's probability spread uniformly over
@@ -419,7 +419,7 @@ public:
         MI_MASK_ARGUMENT(active);
         require_area_sampling();
         auto [u, v] = from_uv(ps.uv);
-        Float cell_pmf = area_cell(u, v, active).second;
+        Float cell_pmf = cell_probability(u, v, active);
         WorldJets J = world_jets<1>(u, v);
         return dr::select(active, area_density(cell_pmf, J.fu, J.fv), 0.f);
     }
@@ -434,7 +434,8 @@ public:
         pi.prim_uv = Point2f(u, v);
         pi.shape = this;
         active &= dr::all((uv >= 0.f) && (uv <= 1.f));
-        SurfaceInteraction3f si = compute_surface_interaction(dr::zeros<Ray3f>(), pi, ray_flags, 0, active);
+        SurfaceInteraction3f si =
+            compute_surface_interaction(dr::zeros<Ray3f>(), pi, ray_flags, 0, active);
         Ray3f ray(si.p + si.n, -si.n, 0.f, Wavelength(0.f));
         si.finalize_surface_interaction(pi, ray, ray_flags, active);
         return si;

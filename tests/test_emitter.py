@@ -80,10 +80,12 @@ def test_pdf_position_agrees_with_sample_position(variant_llvm):
 
 
 def test_non_emitting_shape_builds_no_table(variant_scalar):
-    assert "area_sampling = none (not an emitter)" in str(mi.load_dict(dict(TORUS)))
-    assert "area_sampling = table of 4096 parameter cells" in str(mi.load_dict(emitting_torus()))
+    coarse = {"gamma": 2.0**-6}  # the tree does not matter here
+    plain = mi.load_dict(dict(TORUS, **coarse))
+    assert "area_sampling = none (not an emitter)" in str(plain)
+    assert "area_sampling = table of 4096 parameter cells" in str(mi.load_dict(emitting_torus(**coarse)))
     with pytest.raises(RuntimeError, match="emitter"):
-        mi.load_dict(dict(TORUS)).sample_position(0.0, mi.Point2f(0.5, 0.5))
+        plain.sample_position(0.0, mi.Point2f(0.5, 0.5))
 
 
 def test_textured_radiance_samples_through_eval_parameterization(variant_llvm):
@@ -111,14 +113,24 @@ def test_textured_radiance_samples_through_eval_parameterization(variant_llvm):
 RES, SPP = 64, 64
 
 
-def lit_scene(shape_type, integrator):
+SCENES = {}
+
+
+def lit_scene(shape_type):
+    """One scene per variant and shape type; the integrators are passed to mi.render."""
+    key = (mi.variant(), shape_type)
+    if key not in SCENES:
+        SCENES[key] = make_lit_scene(shape_type)
+    return SCENES[key]
+
+
+def make_lit_scene(shape_type):
     fine = {"chord_error": 2e-4} if shape_type == "vectormesh" else {}
     torus = emitting_torus(type=shape_type, **fine,
                            to_world=mi.ScalarTransform4f().translate([0, 0, 1.2])
                            @ mi.ScalarTransform4f().rotate([1, 0, 0], 50))
     return mi.load_dict({
         "type": "scene",
-        "integrator": integrator,
         "sensor": {
             "type": "perspective", "fov": 45,
             "to_world": mi.ScalarTransform4f().look_at(origin=[0, -5, 3], target=[0, 0, 0.5],
@@ -134,8 +146,8 @@ def lit_scene(shape_type, integrator):
     })
 
 
-def render(sc, seed):
-    img = np.array(mi.render(sc, seed=seed), dtype=np.float64)
+def render(sc, seed, integrator):
+    img = np.array(mi.render(sc, seed=seed, integrator=integrator), dtype=np.float64)
     dr.sync_thread()
     assert np.isfinite(img).all(), "the render has NaN or Inf pixels"
     return img
@@ -155,10 +167,10 @@ def test_lit_by_vectorsurface_matches_vectormesh(integrator, variant):
     (from the per-pixel variance of two seeds of each render, pooled over the
     block) plus 1% of the image mean; the image means within 5 standard errors."""
     mi.set_variant(variant)
-    vec = lit_scene("vectorsurface", integrator)
-    ref = lit_scene("vectormesh", integrator)
-    a0, a1 = render(vec, 0), render(vec, 1)
-    b0, b1 = render(ref, 0), render(ref, 1)
+    vec, ref = lit_scene("vectorsurface"), lit_scene("vectormesh")
+    integrator = mi.load_dict(integrator)
+    a0, a1 = render(vec, 0, integrator), render(vec, 1, integrator)
+    b0, b1 = render(ref, 0, integrator), render(ref, 1, integrator)
     assert b0.mean() > 0.05, "the scene is not lit"
     var = ((a0 - a1) ** 2 + (b0 - b1) ** 2) / 2  # var(a0) + var(b0), per pixel
     B = 8

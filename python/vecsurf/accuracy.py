@@ -139,6 +139,8 @@ def _with_accuracy(tree, targets_of, has, put, load, clone=copy.deepcopy):
     """Load `tree` with the accuracy each vectorsurface lacks derived from the
     sensors. targets_of(tree) lists its vectorsurfaces, has/put read and write
     one of their properties, load(tree) loads a (modified) clone(tree)."""
+    import drjit as dr
+
     missing = [[key for key in ACCURACY_KEYS if not has(t, key)] for t in targets_of(tree)]
     if not any(missing):
         return load(tree)
@@ -146,7 +148,12 @@ def _with_accuracy(tree, targets_of, has, put, load, clone=copy.deepcopy):
     for k, t in enumerate(targets_of(probe)):
         put(t, "gamma", PROBE_GAMMA)
         put(t, "accuracy_source", f"probe {k}")
-    accuracies = _measure(load(probe))
+    probe_scene = load(probe)
+    views = sensor_views(probe_scene)
+    shapes = probe_tags(probe_scene)
+    accuracies = {tag: derive(views, *surface_bounds(shape)) for tag, shape in shapes.items()}
+    del probe_scene, shapes
+    dr.sync_thread()
 
     final = clone(tree)
     for k, (t, keys) in enumerate(zip(targets_of(final), missing)):
@@ -154,25 +161,17 @@ def _with_accuracy(tree, targets_of, has, put, load, clone=copy.deepcopy):
         if not keys:
             continue
         if acc is None:
-            log.info("vecsurf: vectorsurface %d: no perspective or orthographic sensor; "
-                     "gamma and min_distance keep their defaults", k)
+            why = ("the scene has no perspective, thin-lens or orthographic sensor" if not views
+                   else "it is not one of the scene's shapes (inside a shapegroup?)")
+            log.info("vecsurf: vectorsurface %d: %s; gamma and min_distance keep their "
+                     "defaults", k, why)
             continue
         for key in keys:
             put(t, key, float(getattr(acc, key)))
         put(t, "accuracy_source", acc.source(keys))
-        log.info("vecsurf: vectorsurface %d: gamma = %.6g, min_distance = %.6g (%s)", k,
-                 acc.gamma, acc.min_distance, acc.source(keys))
+        used = ", ".join(f"{key} = {getattr(acc, key):.6g}" for key in keys)
+        log.info("vecsurf: vectorsurface %d: %s (%s)", k, used, acc.source(keys))
     return load(final)
-
-
-def _measure(probe_scene) -> dict[str, Accuracy | None]:
-    import drjit as dr
-
-    views = sensor_views(probe_scene)
-    out = {tag: derive(views, *surface_bounds(shape))
-           for tag, shape in probe_tags(probe_scene).items()}
-    dr.sync_thread()
-    return out
 
 
 # ---------------------------------------------------------------------------
