@@ -1,11 +1,13 @@
 #include <mitsuba/core/fwd.h>
 #include <mitsuba/core/properties.h>
 #include <mitsuba/core/transform.h>
+#include <mitsuba/core/distr_1d.h>
 #include <mitsuba/core/util.h>
 #include <mitsuba/render/fwd.h>
 #include <mitsuba/render/interaction.h>
 #include <mitsuba/render/shape.h>
 
+#include "area_sampling.h"
 #include "domain_iteration.h"
 #include "surface_properties.h"
 
@@ -74,6 +76,14 @@ iteration solves o + t d = F(u, v).
      classified. (Default: the diagonal of the surface's bounding box, raised
      where needed so that the sampling takes at most 2^21 = 2 097 152 samples)
 
+ * - accuracy_source
+   - |string|
+   - Set by the package's loaders (``vecsurf.load_file``, ``vecsurf.load_dict``) when
+     they derive ``gamma`` and/or ``min_distance`` from the scene's sensors: says where
+     the values came from, in ``str(shape)``. A derived ``min_distance`` is raised,
+     like the default, where the sampling would need more than 2^21 samples.
+     (Default: empty, the values are the user's or the defaults above)
+
  * - max_depth
    - |int|
    - Deepest level of the octree, 1 to 20. Domains around singular points (a pole,
@@ -104,16 +114,29 @@ iteration solves o + t d = F(u, v).
    - |bool|
    - Flip the normal F_u x F_v. (Default: |false|)
 
+ * - compute_all
+   - |bool|
+   - For benchmarks: fill every field of the interaction (``dp_du``, ``dp_dv``,
+     ``dn_du``, ``dn_dv`` from second derivatives) whatever the ray flags ask for.
+     Normally only what they ask for is computed. (Default: |false|)
+
  * - to_world
    - |transform|
    - Object to world transformation: any affine map, non-uniform scales and shears
      included. The tree is built in world space. (Default: none)
    - |exposed|
 
+As an area light (``<emitter type="area"/>`` inside the shape) it works with every
+integrator: positions are sampled by area from a table of 64 x 64 parameter cells
+weighted by their areas (the cells ``surface_area()`` integrates), uniform in (u, v)
+inside a cell; ``pdf_position`` reads ``uv``, which every interaction fills; a
+textured radiance samples through ``eval_parameterization``. Only a shape with an
+emitter builds the table; ``str(shape)`` says whether it has one.
+
 The hit carries (u, v) in ``prim_uv``; ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
 F_u x F_v normalized, ``dp_du``/``dp_dv`` are the derivatives with respect to that
-``uv``, and ``dn_du``/``dn_dv`` come from exact second derivatives when the ray
-flags ask for them. ``prim_index`` of the interaction is the surface that was hit
+``uv`` (only when the ray flags ask for them or for a shading frame), and
+``dn_du``/``dn_dv`` come from exact second derivatives when the ray flags ask for them. ``prim_index`` of the interaction is the surface that was hit
 (0 for a single surface; for a patch file, the patch's place in the file). A figure of
 N surfaces lays their uv squares side by side: surface k's (u, v) maps to
 ``uv = ((k + (u - u_min)/(u_max - u_min)) / N, (v - v_min)/(v_max - v_min))``, and
@@ -175,6 +198,27 @@ public:
     /// Samples the default min_distance may use (see the parameter table).
     static constexpr uint64_t DefaultSampleBudget = 1ull << 21;
 
+private:
+    /// A surface's parameter ranges as the interaction reads them (see upload_figure).
+    struct Ranges {
+        Float u_lo, u_hi, v_lo, v_hi, u_min, v_min, su, sv;
+    };
+
+    /// A point of the figure in parameters: (u, v) of `surface`.
+    struct ParameterPoint {
+        Float u, v;
+        UInt32 surface;
+        Ranges R;
+    };
+
+    /// F and its derivatives at a parameter point, in world space.
+    struct WorldJets {
+        Point3f p;
+        Vector3f fu, fv, fuu, fuv, fvv;
+    };
+
+public:
+
     VectorSurface(const Properties &props) : Base(props) {
         if constexpr (dr::is_cuda_v<Float>)
             Throw("vectorsurface: the cuda_* variants cannot trace this shape: Mitsuba 3.9.1 "
@@ -184,6 +228,7 @@ public:
                   "scalar_spectral_polarized.");
 
         m_flip_normals = props.get<bool>("flip_normals", false);
+        m_compute_all = props.get<bool>("compute_all", false);
         m_figure = read_figure(props, "vectorsurface");
         read_tree_parameters(props);
         m_explicit_min_distance = props.has_property("min_distance");
@@ -229,6 +274,7 @@ public:
         if (max_samples < 9)
             Throw("vectorsurface: 'max_samples' must be at least 9 (it is %d)", max_samples);
         m_params.max_samples = (uint64_t) max_samples;
+        m_accuracy_source = props.get<std::string>("accuracy_source", "");
     }
 
     /// Build the classification tree for the current to_world.
@@ -242,6 +288,8 @@ public:
             if (!m_explicit_min_distance) {
                 params.min_distance = bbox_diagonal_estimate();
                 params.default_sample_budget = DefaultSampleBudget;
+            } else if (!m_accuracy_source.empty()) {
+                params.default_sample_budget = DefaultSampleBudget;  // derived, not asked for
             }
             m_tree = vecsurf::TreeBuilder(surfaces, params).build();
         } catch (const vecsurf::TreeError &e) {
@@ -249,13 +297,13 @@ public:
         }
         m_min_distance_used = m_tree.stats.min_distance;
         m_iteration = std::make_unique<vecsurf::DomainIteration>(surfaces, m_tree);
-        m_surface_area = 0;
+        m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
+        m_surface_area = m_area_cells.total;
         m_has_singular = false;
-        for (const auto &s : surfaces) {
-            m_surface_area += integrate_area(s);
-            m_has_singular |= find_singular(s);
-        }
+        for (const auto &s : surfaces) m_has_singular |= find_singular(s);
         upload_figure();
+        if (this->is_emitter())
+            build_area_sampling();
     }
 
     /// Per surface, what the interaction reads: the parameter ranges (and
@@ -308,45 +356,22 @@ public:
     }
 
     double bbox_diagonal_estimate() const {
-        vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
-        for (const auto &s : m_figure.surfaces) {
-            vecsurf::Vec3 a, b;
-            if (!s.grid_bounds(m_figure.surfaces.size() > 1 ? 9 : 65, a, b))
-                throw vecsurf::TreeError(
-                    "the surface is not finite everywhere on its parameter ranges: an "
-                    "expression is undefined there (sqrt or log of a negative value, "
-                    "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
-            for (int k = 0; k < 3; ++k) {
-                lo[k] = std::min(lo[k], a[k]);
-                hi[k] = std::max(hi[k], b[k]);
-            }
-        }
+        vecsurf::Vec3 lo, hi;
+        if (!figure_bounds(lo, hi))
+            throw vecsurf::TreeError(
+                "the surface is not finite everywhere on its parameter ranges: an "
+                "expression is undefined there (sqrt or log of a negative value, "
+                "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
         double d = vecsurf::norm(hi - lo);
         if (!(d > 0) || !std::isfinite(d))
             throw vecsurf::TreeError("the bounding box of the surface is degenerate or infinite");
         return d;
     }
 
-    /// Surface area by 4-point Gauss-Legendre on a grid of cells (64 x 64 for
-    /// a single surface, 16 x 16 per patch of a figure).
-    double integrate_area(const vecsurf::Surface &s) const {
-        const int C = m_figure.surfaces.size() > 1 ? 16 : 64;
-        const double x[4] = { -0.8611363115940526, -0.3399810435848563,
-                              0.3399810435848563, 0.8611363115940526 };
-        const double w[4] = { 0.3478548451374538, 0.6521451548625461,
-                              0.6521451548625461, 0.3478548451374538 };
-        double du = (s.u_max - s.u_min) / C, dv = (s.v_max - s.v_min) / C, area = 0;
-        for (int i = 0; i < C; ++i)
-            for (int j = 0; j < C; ++j)
-                for (int a = 0; a < 4; ++a)
-                    for (int b = 0; b < 4; ++b) {
-                        double u = s.u_min + du * (i + 0.5 + 0.5 * x[a]),
-                               v = s.v_min + dv * (j + 0.5 + 0.5 * x[b]);
-                        vecsurf::SurfacePoint p = s.eval(u, v);
-                        area += w[a] * w[b] * vecsurf::norm(vecsurf::cross(p.fu, p.fv));
-                    }
-        return area * du * dv * 0.25;
-    }
+    /// Area cells per parameter per surface: 64 x 64 for a single surface, 16 x 16
+    /// per surface of a figure (the cells surface_area() integrates and an area
+    /// emitter samples).
+    int AreaCellsPerSide() const { return m_figure.surfaces.size() > 1 ? 16 : 64; }
 
     /// Does F_u x F_v vanish somewhere (poles, apices, collapsed patch edges)?
     static bool find_singular(const vecsurf::Surface &s) {
@@ -406,6 +431,85 @@ public:
     Float surface_area() const override { return Float((ScalarFloat) m_surface_area); }
 
     bool has_flipped_normals() const override { return m_flip_normals; }
+
+    //! @}
+    // =============================================================
+
+    // =============================================================
+    //! @{ \name Sampling positions (area emitters)
+    // =============================================================
+
+    /// The table of parameter cells by area; only a shape with an emitter builds it.
+    void build_area_sampling() {
+        std::vector<ScalarFloat> pmf(m_area_cells.area.begin(), m_area_cells.area.end());
+        m_area_distr = DiscreteDistribution<Float>(pmf.data(), pmf.size());
+    }
+
+    /// Index of the cell that holds parameter point q: surface k's cells come
+    /// after those of surfaces 0 .. k-1, row by row along u.
+    UInt32 cell_of(const ParameterPoint &q) const {
+        const int C = m_area_cells.per_side;
+        auto index = [&](const Float &x, const Float &lo, const Float &size) {
+            return UInt32(dr::clip(dr::floor2int<Int32>((x - lo) / size * (ScalarFloat) C), 0,
+                                   C - 1));
+        };
+        return q.surface * (uint32_t) (C * C) + index(q.u, q.R.u_min, q.R.su) * (uint32_t) C +
+               index(q.v, q.R.v_min, q.R.sv);
+    }
+
+    /// Density by area at F(u, v): the cell's probability spread uniformly over
+    /// its (u, v) rectangle, divided by the area element |F_u x F_v|.
+    Float area_density(const Float &cell_pmf, const Ranges &R, const Vector3f &fu,
+                       const Vector3f &fv) const {
+        ScalarFloat inv_cells = 1.f / (ScalarFloat) (m_area_cells.per_side * m_area_cells.per_side);
+        Float jacobian = dr::norm(dr::cross(fu, fv)) * R.su * R.sv * inv_cells;
+        // At a pole the element vanishes: no finite density, and no sample lands there
+        return dr::select(jacobian > 0.f, cell_pmf / jacobian, 0.f);
+    }
+
+    void require_area_sampling() const {
+        if (m_area_distr.empty())
+            Throw("vectorsurface: positions are sampled only on a shape that carries an "
+                  "emitter (<emitter type=\"area\"/> inside the shape)");
+    }
+
+    PositionSample3f sample_position(Float time, const Point2f &sample,
+                                     Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        require_area_sampling();
+        const uint32_t C = (uint32_t) m_area_cells.per_side;
+        auto [cell, sx, cell_pmf] = m_area_distr.sample_reuse_pmf(sample.x(), active);
+        UInt32 surface = cell / (C * C), rest = cell - surface * (C * C);
+        UInt32 i = rest / C, j = rest - i * C;
+        Ranges R = ranges_of(surface, active);
+        ScalarFloat inv_c = 1.f / (ScalarFloat) C;
+        Float u = dr::clip(R.u_min + (Float(i) + dr::clip(sx, 0.f, 1.f)) * inv_c * R.su,
+                           R.u_lo, R.u_hi),
+              v = dr::clip(R.v_min + (Float(j) + sample.y()) * inv_c * R.sv, R.v_lo, R.v_hi);
+        WorldJets J = world_jets<1>(u, v, surface, active);
+        Vector3f N = normal_direction(u, v, surface, R, J, active);
+
+        PositionSample3f ps = dr::zeros<PositionSample3f>();
+        ps.p = J.p;
+        ps.n = Normal3f(N * dr::rcp(dr::norm(N)));
+        if (m_flip_normals)
+            ps.n = -ps.n;
+        ps.uv = to_uv(u, v, surface, R);
+        ps.time = time;
+        ps.pdf = area_density(cell_pmf, R, J.fu, J.fv);
+        ps.delta = false;
+        return ps;
+    }
+
+    /// Reads ps.uv, which the interaction always fills.
+    Float pdf_position(const PositionSample3f &ps, Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        require_area_sampling();
+        ParameterPoint q = from_uv(ps.uv, active);
+        Float cell_pmf = m_area_distr.eval_pmf_normalized(cell_of(q), active);
+        WorldJets J = world_jets<1>(q.u, q.v, q.surface, active);
+        return dr::select(active, area_density(cell_pmf, q.R, J.fu, J.fv), 0.f);
+    }
 
     //! @}
     // =============================================================
@@ -498,8 +602,13 @@ public:
         Ranges R = ranges_of(surface, active);
         Float u = R.u_min + (x - Float(surface)) * R.su,
               v = R.v_min + dr::clip(uv.y(), 0.f, 1.f) * R.sv;
+        active &= dr::all((uv >= 0.f) && (uv <= 1.f));
         SurfaceInteraction3f si = interaction_at(u, v, surface, ray_flags, active);
         si.t = dr::select(active, Float(0.f), dr::Infinity<Float>);
+        PreliminaryIntersection3f pi = dr::zeros<PreliminaryIntersection3f>();
+        pi.shape = this;
+        Ray3f ray(si.p + si.n, -si.n, 0.f, Wavelength(0.f));
+        si.finalize_surface_interaction(pi, ray, ray_flags, active);
         return si;
     }
 
@@ -537,8 +646,13 @@ public:
             << figure_string()
             << "  gamma = " << m_params.gamma << "," << std::endl
             << "  min_distance = " << m_min_distance_used
-            << (m_explicit_min_distance ? "" : " (default)") << ","
-            << std::endl
+            << (m_explicit_min_distance ? "" : " (default)")
+            << (m_explicit_min_distance && m_min_distance_used > m_params.min_distance
+                    ? " (raised from " + std::to_string(m_params.min_distance) +
+                          " to fit the sample budget)"
+                    : "")
+            << "," << std::endl
+            << accuracy_string()
             << "  split = " << (m_params.split == vecsurf::SplitCriterion::Extrema
                                     ? "extrema" : "extrema+normals") << "," << std::endl
             << "  neighbors = " << (m_params.neighbors ? "true" : "false") << "," << std::endl
@@ -564,6 +678,11 @@ public:
             << ", neighbours " << s.stage_seconds[5] << ")," << std::endl
             << "  tree_memory = " << s.memory_bytes << " bytes," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
+            << "  area_sampling = "
+            << (m_area_distr.empty() ? std::string("none (not an emitter)")
+                                     : "table of " + std::to_string(m_area_distr.size()) +
+                                           " parameter cells")
+            << "," << std::endl
 #if defined(VECSURF_COUNTERS)
             << "  counters = packets " << vecsurf::counters.packets << " lanes "
             << vecsurf::counters.lanes << " domains " << vecsurf::counters.domains
@@ -595,10 +714,6 @@ private:
 
     size_t surface_count() const { return m_figure.surfaces.size(); }
 
-    struct Ranges {
-        Float u_lo, u_hi, v_lo, v_hi, u_min, v_min, su, sv;
-    };
-
     Ranges ranges_of(const UInt32 &surface, Mask active) const {
         Ranges R;
         Float *f[RangeFields] = { &R.u_lo, &R.u_hi, &R.v_lo, &R.v_hi,
@@ -616,8 +731,12 @@ private:
     /// Everything the ray flags ask for at (u, v) of `surface`; t is left to the caller.
     SurfaceInteraction3f interaction_at(Float u, Float v, const UInt32 &surface,
                                         uint32_t ray_flags, Mask active) const {
-        bool need_dn = has_flag(ray_flags, RayFlags::dNSdUV) ||
+        // Only what the flags ask for (uv always: pdf_position reads it);
+        // compute_all is for benchmarks that measure what this saves
+        bool need_dn = m_compute_all || has_flag(ray_flags, RayFlags::dNSdUV) ||
                        has_flag(ray_flags, RayFlags::dNGdUV);
+        bool need_dp = need_dn || has_flag(ray_flags, RayFlags::dPdUV) ||
+                       has_flag(ray_flags, RayFlags::ShadingFrame);  // built from dp_du
         Ranges R = ranges_of(surface, active);
 
         // prim_uv travels in single precision: rounding may carry it past the
@@ -627,25 +746,7 @@ private:
         WorldJets J = need_dn ? world_jets<2>(u, v, surface, active)
                               : world_jets<1>(u, v, surface, active);
 
-        Vector3f N = dr::cross(J.fu, J.fv);
-        if (m_has_singular) {
-            // Where F_u x F_v vanishes (a pole, a collapsed patch edge), take
-            // the normal a hair inside the parameter rectangle
-            Float eps_u = (ScalarFloat) vecsurf::SingularNudge * R.su,
-                  eps_v = (ScalarFloat) vecsurf::SingularNudge * R.sv;
-            Float cu = R.u_min + 0.5f * R.su, cv = R.v_min + 0.5f * R.sv;
-            Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
-                  v2 = v + dr::select(v < cv, eps_v, -eps_v);
-            WorldJets K = world_jets<1>(u2, v2, surface, active);
-            Vector3f N2 = dr::cross(K.fu, K.fv);
-            Float a2 = dr::squared_norm(J.fu), b2 = dr::squared_norm(J.fv);
-            const ScalarFloat ratio2 = (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio),
-                              length2 = (ScalarFloat) (vecsurf::SingularLengthFloat *
-                                                       vecsurf::SingularLengthFloat);
-            Mask singular = dr::squared_norm(N) <= ratio2 * a2 * b2 ||
-                            dr::minimum(a2, b2) <= length2 * dr::maximum(a2, b2);
-            N = dr::select(singular, N2, N);
-        }
+        Vector3f N = normal_direction(u, v, surface, R, J, active);
         Float inv_len = dr::rcp(dr::norm(N));
         Normal3f n(N * inv_len);
         if (m_flip_normals)
@@ -660,9 +761,11 @@ private:
         si.p = J.p;
         si.n = n;
         si.sh_frame.n = n;
-        si.uv = Point2f((Float(surface) + (u - R.u_min) / R.su) / count, (v - R.v_min) / R.sv);
-        si.dp_du = J.fu * su;
-        si.dp_dv = J.fv * sv;
+        si.uv = to_uv(u, v, surface, R);
+        if (need_dp) {
+            si.dp_du = J.fu * su;
+            si.dp_dv = J.fv * sv;
+        }
         if (need_dn) {
             // Weingarten: d(N/|N|) = (dN - n (n . dN)) / |N|, with dN from F_uu, F_uv, F_vv
             Vector3f n_raw = N * inv_len;
@@ -679,11 +782,6 @@ private:
         si.instance = nullptr;
         return si;
     }
-
-    struct WorldJets {
-        Point3f p;
-        Vector3f fu, fv, fuu, fuv, fvv;
-    };
 
     /// F and its derivatives in world space, on the variant's own types.
     template <int Order>
@@ -755,6 +853,80 @@ private:
             w.fvv = M * Vector3f(out[0].vv, out[1].vv, out[2].vv);
         }
         return w;
+    }
+
+    /// (u, v) of `surface` mapped to the shape's uv: [0, 1]^2 for one surface; a
+    /// figure of N lays them side by side along u (surface k in [k/N, (k+1)/N]).
+    Point2f to_uv(const Float &u, const Float &v, const UInt32 &surface, const Ranges &R) const {
+        ScalarFloat count = (ScalarFloat) surface_count();
+        return Point2f((Float(surface) + (u - R.u_min) / R.su) / count, (v - R.v_min) / R.sv);
+    }
+
+    /// The inverse of to_uv, inside the parameter ranges.
+    ParameterPoint from_uv(const Point2f &uv, Mask active) const {
+        ScalarFloat n = (ScalarFloat) surface_count();
+        Float x = dr::clip(uv.x(), 0.f, 1.f) * n;
+        ParameterPoint q;
+        q.surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
+        q.R = ranges_of(q.surface, active);
+        q.u = dr::clip(q.R.u_min + (x - Float(q.surface)) * q.R.su, q.R.u_lo, q.R.u_hi);
+        q.v = dr::clip(q.R.v_min + dr::clip(uv.y(), 0.f, 1.f) * q.R.sv, q.R.v_lo, q.R.v_hi);
+        return q;
+    }
+
+    /// F_u x F_v (not normalized); where it vanishes (a pole, a collapsed patch
+    /// edge), the one a hair inside the parameter rectangle: the limit normal.
+    Vector3f normal_direction(const Float &u, const Float &v, const UInt32 &surface,
+                              const Ranges &R, const WorldJets &J, Mask active) const {
+        Vector3f N = dr::cross(J.fu, J.fv);
+        if (!m_has_singular)
+            return N;
+        Float a2 = dr::squared_norm(J.fu), b2 = dr::squared_norm(J.fv);
+        const ScalarFloat ratio2 = (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio),
+                          length2 = (ScalarFloat) (vecsurf::SingularLengthFloat *
+                                                   vecsurf::SingularLengthFloat);
+        Mask singular = dr::squared_norm(N) <= ratio2 * a2 * b2 ||
+                        dr::minimum(a2, b2) <= length2 * dr::maximum(a2, b2);
+        if constexpr (!dr::is_jit_v<Float>) {
+            if (dr::none(singular))
+                return N;  // one ray at a time: evaluate F again only at a pole
+        }
+        Float eps_u = (ScalarFloat) vecsurf::SingularNudge * R.su,
+              eps_v = (ScalarFloat) vecsurf::SingularNudge * R.sv;
+        Float cu = R.u_min + 0.5f * R.su, cv = R.v_min + 0.5f * R.sv;
+        Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
+              v2 = v + dr::select(v < cv, eps_v, -eps_v);
+        WorldJets K = world_jets<1>(u2, v2, surface, active);
+        return dr::select(singular, dr::cross(K.fu, K.fv), N);
+    }
+
+    /// Bounds of the figure on a grid per surface (65 x 65 for one surface, 17 x 17
+    /// per surface of a figure); false if it is not finite somewhere.
+    bool figure_bounds(vecsurf::Vec3 &lo, vecsurf::Vec3 &hi) const {
+        lo = vecsurf::Vec3(1e300, 1e300, 1e300);
+        hi = vecsurf::Vec3(-1e300, -1e300, -1e300);
+        for (const auto &s : m_figure.surfaces) {
+            vecsurf::Vec3 a, b;
+            if (!s.grid_bounds(m_figure.surfaces.size() > 1 ? 17 : 65, a, b)) return false;
+            for (int k = 0; k < 3; ++k) {
+                lo[k] = std::min(lo[k], a[k]);
+                hi[k] = std::max(hi[k], b[k]);
+            }
+        }
+        return true;
+    }
+
+    /// The source of gamma and min_distance, and the figure's world bounds (what
+    /// the package's loader measures viewing distances to).
+    std::string accuracy_string() const {
+        std::ostringstream oss;
+        if (!m_accuracy_source.empty())
+            oss << "  accuracy_source = \"" << m_accuracy_source << "\"," << std::endl;
+        vecsurf::Vec3 lo, hi;
+        if (figure_bounds(lo, hi))
+            oss << "  surface_bounds = [" << lo.x << ", " << lo.y << ", " << lo.z << "] - ["
+                << hi.x << ", " << hi.y << ", " << hi.z << "]," << std::endl;
+        return oss.str();
     }
 
     //! @}
@@ -849,8 +1021,11 @@ private:
     vecsurf::Tree m_tree;
     std::unique_ptr<vecsurf::DomainIteration> m_iteration;
     double m_surface_area = 0;
+    vecsurf::AreaCells m_area_cells;
+    DiscreteDistribution<Float> m_area_distr;  ///< empty unless the shape emits
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;
+    std::string m_accuracy_source;  ///< where gamma and min_distance came from
     bool m_has_singular = false;
     bool m_flip_normals = false;
     // What the interaction reads, per surface (see upload_figure)
@@ -862,6 +1037,7 @@ private:
     bool m_is_patches = false;
     int m_deg_u = 0, m_deg_v = 0;
     size_t m_max_registers = 0;
+    bool m_compute_all = false;  ///< fill every field whatever the ray flags ask
 
     MI_TRAVERSE_CB(Base)
 };
