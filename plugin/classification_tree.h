@@ -864,19 +864,9 @@ private:
         pc.fvv = Vec3f((e.fv - f.fv) * (0.5 / hv));
         pc.fuv = Vec3f(((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5);
 
-        double m = m_tree.margin;
-        pc.aabb = Boxf(Box{ lo + m_origin, hi + m_origin }.expanded(m));
         double len = norm(nsum);
         pc.n0 = Vec3f(len > 0 ? nsum * (1.0 / len) : Vec3());
         Vec3 n0 = pc.n0;  // the stored (rounded) direction: the slab must hold for it
-        double h0 = 1e300, h1 = -1e300;
-        for (uint32_t i : samples) {
-            double h = dot(n0, sample_pos(i) + m_origin);
-            h0 = std::min(h0, h);
-            h1 = std::max(h1, h);
-        }
-        pc.h0 = round_down(h0 - m);
-        pc.h1 = round_up(h1 + m);
         // The cone of normals around n0; a ray steeper than it crosses the
         // piece at most once (the piece is a graph over the plane of n0)
         double cos_min = 1.0;
@@ -889,6 +879,41 @@ private:
             }
             cos_min = std::min(cos_min, nn[0] * n0.x + nn[1] * n0.y + nn[2] * n0.z);
         }
+
+        /* Bounds of the surface over the piece's whole rectangle, which reaches
+           one grid step beyond its samples: the grid samples in it (some held
+           by other leaves), padded by how far a grid cell may bulge out of its
+           corners' box. A cell's sides are at most the margin long (the step
+           (8)) and the normal turns by at most m_normal_step across it, so the
+           bulge is below margin * normal_step / 4: pad by twice that. Next to
+           a singular sample, where the turn is not measured, pad by the margin. */
+        Vec3 blo(1e300, 1e300, 1e300), bhi(-1e300, -1e300, -1e300);
+        double h0 = 1e300, h1 = -1e300;
+        bool near_singular = pc.singular;
+        for (int64_t k = k0 - 1; k <= k1 + 1; ++k)
+            for (int64_t l = l0 - 1; l <= l1 + 1; ++l) {
+                int64_t kk = S.wrap_u ? ((k % gr.nu) + gr.nu) % gr.nu
+                                      : std::min<int64_t>(std::max<int64_t>(k, 0), gr.nu - 1);
+                int64_t ll = S.wrap_v ? ((l % gr.nv) + gr.nv) % gr.nv
+                                      : std::min<int64_t>(std::max<int64_t>(l, 0), gr.nv - 1);
+                uint32_t i = (uint32_t) (gr.offset + (uint64_t) kk * gr.nv + (uint64_t) ll);
+                const float *nn = &m_nrm[3 * (size_t) i];
+                near_singular |= nn[0] == 0 && nn[1] == 0 && nn[2] == 0;
+                Vec3 p = sample_pos(i) + m_origin;
+                for (int a = 0; a < 3; ++a) {
+                    blo[a] = std::min(blo[a], p[a]);
+                    bhi[a] = std::max(bhi[a], p[a]);
+                }
+                double h = dot(n0, p);
+                h0 = std::min(h0, h);
+                h1 = std::max(h1, h);
+            }
+        double m = m_tree.margin;
+        double pad = near_singular ? m : std::min(m, m * (0.5 * m_normal_step + 1e-3)) +
+                                             1e-7 * m_tree.scale;
+        pc.aabb = Boxf(Box{ blo, bhi }.expanded(pad));
+        pc.h0 = round_down(h0 - pad);
+        pc.h1 = round_up(h1 + pad);
         // Between samples the normal turns by at most about one grid step more
         double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_normal_step;
         pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? round_up(std::sin(widest)) : 1.f;

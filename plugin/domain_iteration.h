@@ -83,9 +83,16 @@ public:
         double len_d = norm(ray.d), separation = 1e-7 * m_tree.scale / len_d;
         for (uint32_t q = 0; q < dom.piece_count; ++q) {
             const Piece &pc = m_tree.pieces[m_tree.piece_index[dom.piece_begin + q]];
+            // Cull by the piece's bounds; seed on the ray's stretch in the bounds
+            // grown by the margin (a grazing ray's roots may lie just outside
+            // the stretch through the tight bounds, where Newton is poorly posed)
             double pa = ta, pb = std::min(tb, best.t);
             clip_box(ray, inv_d, Box(pc.aabb), pa, pb);
             if (!(pa <= pb) || !clip_slab(ray, pc, pa, pb)) continue;
+            pa = ta;
+            pb = std::min(tb, best.t);
+            clip_box(ray, inv_d, Box(pc.aabb).expanded(m_tree.margin), pa, pb);
+            clip_slab(ray, pc, pa, pb, m_tree.margin);
             VECSURF_COUNT(pieces);
 
             if (!have_frame) {
@@ -168,12 +175,14 @@ private:
                  Vec3(b, sign + n.y * n.y * a, -n.y) };
     }
 
-    /// The ray's interval inside the slab h0 <= n0 . x <= h1 of the piece.
-    static bool clip_slab(const RayD &r, const Piece &pc, double &pa, double &pb) {
+    /// The ray's interval inside the slab h0 - grow <= n0 . x <= h1 + grow of the piece.
+    static bool clip_slab(const RayD &r, const Piece &pc, double &pa, double &pb,
+                          double grow = 0) {
         if (pc.n0.x == 0 && pc.n0.y == 0 && pc.n0.z == 0) return true;
         double ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0);
-        if (hd == 0) return ho >= pc.h0 && ho <= pc.h1;
-        double t0 = (pc.h0 - ho) / hd, t1 = (pc.h1 - ho) / hd;
+        double h0 = pc.h0 - grow, h1 = pc.h1 + grow;
+        if (hd == 0) return ho >= h0 && ho <= h1;
+        double t0 = (h0 - ho) / hd, t1 = (h1 - ho) / hd;
         if (t0 > t1) std::swap(t0, t1);
         pa = std::max(pa, t0);
         pb = std::min(pb, t1);
