@@ -13,25 +13,12 @@ import mitsuba as mi
 
 from conftest import (SPHERE, TORUS, angle_between, mi_rays, random_rays, sphere_hits,
                       torus_distance, torus_hits, trace)
+from vecsurf.truth import COS_MIN, MISS_DIST
+from vecsurf.truth import compare as check_against_truth
 
 N_RAYS = 100_000
-COS_MIN = 1e-3
-MISS_DIST = 1e-4
 T_REL = 1e-5
 N_ANGLE = 1e-4
-
-
-def check_against_truth(valid, t, n, truth_hit, truth_t, truth_n, d, dist_of_hit):
-    d = d.astype(np.float64)
-    cos = np.abs(np.sum(d * truth_n, axis=1))
-    must_hit = truth_hit & (cos >= COS_MIN)
-    holes = np.count_nonzero(must_hit & ~valid)
-    # A reported hit off the true surface: the hit point's distance to it
-    false_hits = np.count_nonzero(valid & ~truth_hit & (dist_of_hit > MISS_DIST))
-    both = must_hit & valid
-    rel_t = np.abs(t[both] - truth_t[both]) / truth_t[both]
-    ang = angle_between(n[both], truth_n[both])
-    return holes, false_hits, rel_t, ang, np.count_nonzero(must_hit)
 
 
 def assert_bounds(name, min_fraction, holes, false_hits, rel_t, ang, count):

@@ -10,18 +10,10 @@ import pytest
 import mitsuba as mi
 
 from conftest import SPHERE, TORUS
+from vecsurf.bench import tree_stats as stats
 
 FIELDS = ["samples", "dp", "depth", "nodes", "leaves", "surface_leaves", "neighbor_leaves",
           "max_depth_leaves", "domains", "pieces", "build_time", "tree_memory"]
-
-
-def stats(shape) -> dict:
-    out = {}
-    for line in str(shape).splitlines():
-        m = re.match(r"\s*(\w+) = ([-+]?[0-9][-+0-9.e]*)", line)
-        if m:
-            out[m.group(1)] = float(m.group(2))
-    return out
 
 
 def load(variant, **kw):

@@ -8,13 +8,16 @@ alternatives a user would pick, as ratios measured side by side in one run.
   mesh with the same normal accuracy.
 
 Times are medians of `--repeats` renders after one warm-up render (which
-also compiles and caches Dr.Jit's kernels), all in this one process.
+also compiles and caches Dr.Jit's kernels), all in this one process; the two
+scenes of a comparison take turns. The helpers here (scene, timing, tree
+statistics, machine) also serve `python -m vecsurf study`.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import re
 import statistics
 import time
 
@@ -22,17 +25,7 @@ import numpy as np
 
 import vecsurf
 
-SPHERE = {
-    "type": "vectorsurface",
-    "x": "sin(u)*cos(v)", "y": "sin(u)*sin(v)", "z": "cos(u)",
-    "u_min": 0.0, "u_max": "pi", "v_min": 0.0, "v_max": "2*pi",
-}
-TORUS = {
-    "type": "vectorsurface",
-    "x": "(R + r*cos(v)) * cos(u)", "y": "(R + r*cos(v)) * sin(u)", "z": "r*sin(v)",
-    "u_min": 0.0, "u_max": "2*pi", "v_min": 0.0, "v_max": "2*pi",
-    "R": 1.0, "r": 0.35,
-}
+from vecsurf.truth import SPHERE, TORUS
 
 
 def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35):
@@ -83,30 +76,40 @@ def scene_with(shape, res: int, spp: int):
     })
 
 
-def time_render(scene, repeats: int) -> float:
+def render_timed(scene, seed: int = 0):
+    """One render, waited for: (seconds, image as a float64 array)."""
     import drjit as dr
     import mitsuba as mi
 
-    img = mi.render(scene, seed=0)  # warm-up: traces and compiles the kernels
+    t0 = time.perf_counter()
+    img = mi.render(scene, seed=seed)
     dr.eval(img)
     dr.sync_thread()
-    times = []
+    return time.perf_counter() - t0, np.array(img, dtype=np.float64)
+
+
+def time_renders(scenes, repeats: int):
+    """Median render time of each scene after one warm-up render of each (which
+    traces the kernels and compiles them or loads them from Dr.Jit's cache).
+    The scenes take turns, so a change in the machine's load hits all of them
+    alike. Returns the medians, the warm-up times and the warm-up images (seed 0)."""
+    first = [render_timed(scene, 0) for scene in scenes]
+    times = [[] for _ in scenes]
     for k in range(repeats):
-        t0 = time.perf_counter()
-        img = mi.render(scene, seed=k + 1)
-        dr.eval(img)
-        dr.sync_thread()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for scene, out in zip(scenes, times):
+            out.append(render_timed(scene, k + 1)[0])
+    return ([statistics.median(t) for t in times], [f[0] for f in first],
+            [f[1] for f in first])
 
 
 def tree_stats(shape) -> dict:
+    """The numeric fields of str(shape) of a vectorsurface (samples, dp, depth,
+    leaves, ..., build_time in seconds, tree_memory in bytes)."""
     out = {}
     for line in str(shape).splitlines():
-        line = line.strip().rstrip(",")
-        if " = " in line:
-            k, v = line.split(" = ", 1)
-            out[k] = v
+        m = re.match(r"\s*(\w+) = ([-+]?[0-9][-+0-9.e]*)", line)
+        if m:
+            out[m.group(1)] = float(m.group(2))
     return out
 
 
@@ -131,7 +134,7 @@ def run(args) -> int:
 
     def pair(name_a, shape_a, name_b, shape_b):
         sa, sb = scene_with(shape_a, res, spp), scene_with(shape_b, res, spp)
-        ta, tb = time_render(sa, rep), time_render(sb, rep)
+        (ta, tb), _, _ = time_renders([sa, sb], rep)
         rows.append((f"{name_a} / {name_b}", ta, tb, ta / tb))
         print(f"{name_a:28s} {ta:7.3f} s   {name_b:28s} {tb:7.3f} s   ratio {ta / tb:5.2f}")
 
@@ -146,13 +149,13 @@ def run(args) -> int:
         torus = mi.load_dict(dict(TORUS))
         builds.append(time.perf_counter() - t0)
     st = tree_stats(torus)
-    mem = int(st["tree_memory"].split()[0])
+    mem = int(st["tree_memory"])
     # A mesh whose mean normal error is under 0.1 degree needs about 262 000 triangles
     # (float32 positions and normals, uint32 indices, shared vertices)
     mesh_tris = 262_144
     mesh_bytes = (mesh_tris // 2) * 24 + mesh_tris * 12
     print(f"torus tree: build {statistics.median(builds):.3f} s (median of 3 loads), "
-          f"{st['domains']} domains, memory {mem} bytes; mesh of {mesh_tris} triangles "
+          f"{st['domains']:.0f} domains, memory {mem} bytes; mesh of {mesh_tris} triangles "
           f"{mesh_bytes} bytes; ratio {mem / mesh_bytes:.3f}")
     if args.output:
         with open(args.output, "w") as f:
@@ -162,6 +165,6 @@ def run(args) -> int:
             for name, ta, tb, r in rows:
                 f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
             f.write(f"\nTorus tree at the default gamma: build {statistics.median(builds):.3f} s, "
-                    f"{st['domains']} domains, {mem} bytes; a 262 144-triangle mesh: "
+                    f"{st['domains']:.0f} domains, {mem} bytes; a 262 144-triangle mesh: "
                     f"{mesh_bytes} bytes (ratio {mem / mesh_bytes:.3f}).\n")
     return 0
