@@ -1,8 +1,9 @@
-"""Command-line tools: ``python -m vecsurf {plugin-dir,render,tessellate,bench}``."""
+"""Command-line tools: ``python -m vecsurf {plugin-dir,render,tessellate,bench,study}``."""
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -151,6 +152,39 @@ def cmd_bench(args) -> int:
     return bench.run(args)
 
 
+def cmd_study(args) -> int:
+    from vecsurf import study
+
+    _set_variant(args.variant)
+    return study.run(args)
+
+
+def _number(kind: str, low: float, high: float = math.inf, closed_low: bool = False):
+    """An argparse type: a number in (low, high) (or [low, high)); `2^-k` allowed."""
+    def parse(text: str) -> float:
+        try:
+            value = 2.0 ** float(text[2:]) if text.startswith("2^") else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"'{text}' is not a number ({kind})")
+        if not (value >= low if closed_low else value > low) or not value < high:
+            lo = "[" if closed_low else "("
+            raise argparse.ArgumentTypeError(f"{text} is outside {lo}{low:g}, {high:g}) ({kind})")
+        return value
+    return parse
+
+
+def _count(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"'{text}' is not a whole number")
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{text} is less than {low}")
+        return value
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m vecsurf",
                                 description="Vector-defined analytic surfaces for Mitsuba 3.")
@@ -191,9 +225,56 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--repeats", type=int, default=5, help="timed repetitions (default: 5)")
     s.add_argument("--output", help="also write the results as Markdown to this file")
     s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser(
+        "study", help="what accuracy costs in time: tree settings against meshes, as CSV, "
+        "Markdown and plots",
+        description="Sweep gamma, min_distance, the split criterion and neighbour inclusion "
+        "for a surface, and vectormesh at a sweep of chord errors (and, for the sphere, "
+        "Mitsuba's sphere), on one scene and one ray set; write vector.csv, alternatives.csv, "
+        "refused.csv, study.md and PNG plots.")
+    s.add_argument("--surface", nargs="+", choices=["sphere", "torus", "klein"], dest="surfaces",
+                   help="surfaces to study (default: torus klein; --quick: torus)")
+    gamma = _number("gamma, radians", 0.0, 1.0)
+    s.add_argument("--gamma", nargs="+", type=gamma, dest="gammas", metavar="G",
+                   help="gammas of the gamma sweep, e.g. 2^-6 or 0.01 "
+                        "(default: 2^-4 ... 2^-14; --quick: 2^-4 ... 2^-7)")
+    s.add_argument("--min-distance", type=_number("min_distance, world units", 0.0),
+                   help="L_min of the gamma sweep (default: the camera's distance to the "
+                        "surface's bounding box)")
+    s.add_argument("--distance-gamma", type=gamma, metavar="G",
+                   help="gamma of the min_distance sweep (default: 2^-10; --quick: 2^-7)")
+    s.add_argument("--distance-factors", nargs="+", type=_number("min_distance factor", 0.0),
+                   metavar="F", help="the min_distance sweep as multiples of the gamma sweep's "
+                                     "L_min (default: 1 2 4 ... 32; --quick: 1 2 4)")
+    s.add_argument("--chord-error", nargs="+", type=_number("chord error, x diagonal", 0.0, 1.0),
+                   dest="chord_errors", metavar="C",
+                   help="vectormesh chord errors as fractions of the bounding-box diagonal "
+                        "(default: 1e-2 ... 1e-5, 10^0.5 apart; --quick: 1e-2 1e-3 1e-4)")
+    s.add_argument("--rays", type=_count(1000),
+                   help="random rays for the hole, false-hit and error rates "
+                        "(default: 100000; --quick: 20000)")
+    s.add_argument("--res", type=_count(8), help="image side in pixels (default: 64; --quick: 32)")
+    s.add_argument("--spp", type=_count(1), help="samples per pixel (default: 4; --quick: 2)")
+    s.add_argument("--repeats", type=_count(1),
+                   help="timed renders per setting (default: 3; --quick: 1)")
+    s.add_argument("--max-samples", type=_count(9),
+                   help="vectorsurface's max_samples: settings needing more are recorded in "
+                        "refused.csv (default: the plugin's, 16777216)")
+    s.add_argument("--seed", type=int, default=1, help="seed of the random rays (default: 1)")
+    s.add_argument("--quick", action="store_true",
+                   help="a small sweep of the torus (the test suite runs it)")
+    s.add_argument("-o", "--output", default="study",
+                   help="folder for the CSV files and study.md (default: study)")
+    s.add_argument("--images", help="folder for the PNG plots (default: the output folder)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--variant", default="llvm_ad_rgb")
+    s.set_defaults(func=cmd_study)
     return p
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     return args.func(args)
