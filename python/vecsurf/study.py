@@ -12,8 +12,8 @@ same scene and the same rays:
   render, and the render-time ratio to the reference setting measured turn
   about with it;
 - accuracy on `--rays` random rays against an independent truth (closed forms
-  for the sphere and torus; for other surfaces a fine mesh's hits polished by
-  Newton's method on the formula in float64): hole and false-hit rates, t and
+  for the sphere and torus; for other surfaces two fine meshes' hits polished
+  by Newton's method on the formula in float64): hole and false-hit rates, t and
   normal errors; and the image error against the reference setting's render.
 
 Writes vector.csv, alternatives.csv, refused.csv, study.md and three PNG plots.
@@ -124,7 +124,7 @@ class Truth:
         else:
             self.param = truth.Parametric(surface)
             # Two meshes: a ray that slips through an edge of one (about 1 in 10^5) hits the other
-            self.hit, self.t, self.n = np.zeros(len(o), bool), np.full(len(o), np.inf), np.zeros_like(o)
+            self.hit, self.t, self.n = np.zeros(len(o), bool), np.full(len(o), np.inf), np.zeros((len(o), 3))
             for cells in TRUTH_CELLS:
                 mesh = mi.load_dict({"type": "scene", "s": dict(surface, type="vectormesh",
                                                                  u_res=cells, v_res=cells)})
@@ -156,6 +156,19 @@ class Truth:
                     false_hit_rate=false_hits / rays,
                     t_err_mean=float(rel_t.mean()), t_err_max=float(rel_t.max()),
                     n_err_mean=float(ang.mean()), n_err_max=float(ang.max()))
+
+
+def load_tree(props: dict):
+    """(shape, None), or (None, the plugin's reason) when it refuses the
+    sampling for needing more than max_samples samples."""
+    import mitsuba as mi
+
+    try:
+        return mi.load_dict(props), None
+    except RuntimeError as e:
+        if "max_samples" not in str(e):
+            raise
+        return None, str(e).strip().splitlines()[-1].split("vectorsurface: ")[-1]
 
 
 def image_error(img, ref) -> float:
@@ -206,13 +219,10 @@ class Study:
         todo = settings(cfg, view)
         ref_setting, base_shape = None, None
         for s in sorted((s for s in todo if s.sweep == "gamma"), key=lambda s: s.gamma):
-            try:
-                base_shape = mi.load_dict(s.shape(surface, a.max_samples))
+            base_shape, _ = load_tree(s.shape(surface, a.max_samples))
+            if base_shape is not None:
                 ref_setting = s
                 break
-            except RuntimeError as e:
-                if "max_samples" not in str(e):
-                    raise
         if ref_setting is None:
             raise SystemExit(f"vecsurf study: the plugin refuses every gamma for {name} at "
                              f"min_distance = {view:.4g}; raise --max-samples or --gamma")
@@ -230,15 +240,11 @@ class Study:
                                      f"L={s.min_distance:.3g}")
             base = dict(surface=name, sweep=s.sweep, gamma=s.gamma,
                         min_distance=s.min_distance, split=s.split, neighbors=int(s.neighbors))
-            try:
-                t0 = time.perf_counter()
-                shape = mi.load_dict(s.shape(surface, a.max_samples))
-                load = time.perf_counter() - t0
-            except RuntimeError as e:
-                if "max_samples" not in str(e):
-                    raise
-                msg = str(e).strip().splitlines()[-1]
-                self.refused_rows.append(dict(base, note=msg.split("vectorsurface: ")[-1]))
+            t0 = time.perf_counter()
+            shape, refusal = load_tree(s.shape(surface, a.max_samples))
+            load = time.perf_counter() - t0
+            if shape is None:
+                self.refused_rows.append(dict(base, note=refusal))
                 progress.update()
                 continue
             st = bench.tree_stats(shape)
@@ -248,7 +254,6 @@ class Study:
                                              "neighbor_leaves", "max_depth_leaves", "domains")})
             row.update(self.measure(shape, base_scene, ref_img, tr))
             self.vector_rows.append(row)
-            del shape
             progress.update()
 
         alts = [("vectormesh", c) for c in cfg["chord_errors"]]
