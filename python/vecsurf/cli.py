@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder for the CSV files and study.md (default: study)")
     s.add_argument("--images", help="folder for the PNG plots (default: the output folder)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
-    s.add_argument("--variant", default="llvm_ad_rgb")
+    s.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
     s.set_defaults(func=cmd_study)
     return p
 
