@@ -16,13 +16,16 @@ ray flags ask for) and with `compute_all` (every field, second derivatives
 included, as if every ray asked for everything).
 
 Times are medians of `--repeats` renders after one warm-up render (which
-also compiles and caches Dr.Jit's kernels), all in this one process.
+also compiles and caches Dr.Jit's kernels), all in this one process; the two
+scenes of a comparison take turns. The helpers here (scene, timing, tree
+statistics, machine) also serve `python -m vecsurf study`.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import re
 import statistics
 import time
 
@@ -30,17 +33,7 @@ import numpy as np
 
 import vecsurf
 
-SPHERE = {
-    "type": "vectorsurface",
-    "x": "sin(u)*cos(v)", "y": "sin(u)*sin(v)", "z": "cos(u)",
-    "u_min": 0.0, "u_max": "pi", "v_min": 0.0, "v_max": "2*pi",
-}
-TORUS = {
-    "type": "vectorsurface",
-    "x": "(R + r*cos(v)) * cos(u)", "y": "(R + r*cos(v)) * sin(u)", "z": "r*sin(v)",
-    "u_min": 0.0, "u_max": "2*pi", "v_min": 0.0, "v_max": "2*pi",
-    "R": 1.0, "r": 0.35,
-}
+from vecsurf.truth import SPHERE, TORUS
 
 
 #: Bounding-box diagonal of Newell's teapot (x -3..3.525, y -2..2, z 0..3.15)
@@ -95,21 +88,30 @@ def scene_with(shape, res: int, spp: int):
     })
 
 
-def time_render(scene, repeats: int) -> float:
+def render_timed(scene, seed: int = 0):
+    """One render, waited for: (seconds, image as a float64 array)."""
     import drjit as dr
     import mitsuba as mi
 
-    img = mi.render(scene, seed=0)  # warm-up: traces and compiles the kernels
+    t0 = time.perf_counter()
+    img = mi.render(scene, seed=seed)
     dr.eval(img)
     dr.sync_thread()
-    times = []
+    return time.perf_counter() - t0, np.array(img, dtype=np.float64)
+
+
+def time_renders(scenes, repeats: int):
+    """Median render time of each scene after one warm-up render of each (which
+    traces the kernels and compiles them or loads them from Dr.Jit's cache).
+    The scenes take turns, so a change in the machine's load hits all of them
+    alike. Returns the medians, the warm-up times and the warm-up images (seed 0)."""
+    first = [render_timed(scene, 0) for scene in scenes]
+    times = [[] for _ in scenes]
     for k in range(repeats):
-        t0 = time.perf_counter()
-        img = mi.render(scene, seed=k + 1)
-        dr.eval(img)
-        dr.sync_thread()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for scene, out in zip(scenes, times):
+            out.append(render_timed(scene, k + 1)[0])
+    return ([statistics.median(t) for t in times], [f[0] for f in first],
+            [f[1] for f in first])
 
 
 def time_alternating(scene_a, scene_b, repeats: int) -> tuple[float, float, float]:
@@ -134,12 +136,13 @@ def time_alternating(scene_a, scene_b, repeats: int) -> tuple[float, float, floa
 
 
 def tree_stats(shape) -> dict:
+    """The numeric fields of str(shape) of a vectorsurface (samples, dp, depth,
+    leaves, ..., build_time in seconds, tree_memory in bytes)."""
     out = {}
     for line in str(shape).splitlines():
-        line = line.strip().rstrip(",")
-        if " = " in line:
-            k, v = line.split(" = ", 1)
-            out[k] = v
+        m = re.match(r"\s*(\w+) = ([-+]?[0-9][-+0-9.e]*)", line)
+        if m:
+            out[m.group(1)] = float(m.group(2))
     return out
 
 
@@ -254,7 +257,7 @@ def run(args) -> int:
 
     def pair(name_a, shape_a, name_b, shape_b):
         sa, sb = scene_with(shape_a, res, spp), scene_with(shape_b, res, spp)
-        ta, tb = time_render(sa, rep), time_render(sb, rep)
+        (ta, tb), _, _ = time_renders([sa, sb], rep)
         rows.append((f"{name_a} / {name_b}", ta, tb, ta / tb))
         print(f"{name_a:28s} {ta:7.3f} s   {name_b:28s} {tb:7.3f} s   ratio {ta / tb:5.2f}")
 
@@ -267,14 +270,21 @@ def run(args) -> int:
     fit = {"to_world": mi.ScalarTransform4f().translate([0, 0, -0.6]) @
            mi.ScalarTransform4f().scale(0.4)}
     teapot = {"type": "vectorsurface", "filename": vecsurf.teapot_path(), **fit}
+    meshes = []
     for chord in (1e-3, 1e-4):
         mesh = {"type": "vectormesh", "filename": vecsurf.teapot_path(), **fit,
                 "chord_error": chord * TEAPOT_DIAGONAL * 0.4}
-        tris = int(tree_stats(mi.load_dict(dict(mesh)))["face_count"])
+        ms = tree_stats(mi.load_dict(dict(mesh)))
+        tris = int(ms["face_count"])
+        # float32 positions, normals and uv per vertex, uint32 indices per face
+        meshes.append((chord, tris, int(ms["vertex_count"]) * 32 + tris * 12))
         pair("vectorsurface teapot", teapot, f"mesh teapot {tris} tris", mesh)
     st_teapot = tree_stats(mi.load_dict(dict(teapot)))
-    print(f"teapot tree: {st_teapot['domains']} domains, memory "
-          f"{st_teapot['tree_memory']}, build {st_teapot['build_time'].split(' (')[0]}")
+    teapot_line = (f"teapot tree: {st_teapot['domains']:.0f} domains, "
+                   f"{st_teapot['tree_memory']:.0f} bytes, build {st_teapot['build_time']:.2f} s; "
+                   + "; ".join(f"mesh at chord {c:g} x diagonal: {t} triangles, {b} bytes"
+                               for c, t, b in meshes))
+    print(teapot_line)
 
     builds = []
     for k in range(3):
@@ -282,13 +292,13 @@ def run(args) -> int:
         torus = mi.load_dict(dict(TORUS))
         builds.append(time.perf_counter() - t0)
     st = tree_stats(torus)
-    mem = int(st["tree_memory"].split()[0])
+    mem = int(st["tree_memory"])
     # A mesh whose mean normal error is under 0.1 degree needs about 262 000 triangles
     # (float32 positions and normals, uint32 indices, shared vertices)
     mesh_tris = 262_144
     mesh_bytes = (mesh_tris // 2) * 24 + mesh_tris * 12
     print(f"torus tree: build {statistics.median(builds):.3f} s (median of 3 loads), "
-          f"{st['domains']} domains, memory {mem} bytes; mesh of {mesh_tris} triangles "
+          f"{st['domains']:.0f} domains, memory {mem} bytes; mesh of {mesh_tris} triangles "
           f"{mesh_bytes} bytes; ratio {mem / mesh_bytes:.3f}")
     if args.output:
         with open(args.output, "w") as f:
@@ -297,10 +307,8 @@ def run(args) -> int:
             f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
             for name, ta, tb, r in rows:
                 f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
-            f.write(f"\nTeapot tree: {st_teapot['domains']} domains, "
-                    f"{st_teapot['tree_memory']}, build {st_teapot['build_time'].split(' (')[0]}; "
-                    "the meshes' chord errors are 1e-3 and 1e-4 of the bounding-box diagonal.\n")
+            f.write(f"\n{teapot_line[0].upper() + teapot_line[1:]}.\n")
             f.write(f"\nTorus tree at the default gamma: build {statistics.median(builds):.3f} s, "
-                    f"{st['domains']} domains, {mem} bytes; a 262 144-triangle mesh: "
+                    f"{st['domains']:.0f} domains, {mem} bytes; a 262 144-triangle mesh: "
                     f"{mesh_bytes} bytes (ratio {mem / mesh_bytes:.3f}).\n")
     return 0
