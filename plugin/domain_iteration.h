@@ -44,7 +44,6 @@ struct Hit {
     double u = 0, v = 0;
     double u_unwrapped = 0, v_unwrapped = 0;  ///< as the iteration left them
     uint32_t domain = 0;
-    uint32_t surface = 0;  ///< which surface of the figure
     bool valid() const { return t < std::numeric_limits<double>::infinity(); }
 };
 
@@ -344,7 +343,6 @@ private:
         out.v_unwrapped = v;
         out.u = S.wrap_u_value(u);
         out.v = S.wrap_v_value(v);
-        out.surface = pc.surface;
         return Status::Hit;
     }
 

@@ -249,4 +249,20 @@ struct Surface {
     }
 };
 
+/// Bounds of a figure on a grid per surface (65 x 65 for a single surface, 17 x 17
+/// per surface of a figure); false if F is not finite somewhere on them.
+inline bool figure_bounds(const std::vector<Surface> &surfaces, Vec3 &lo, Vec3 &hi) {
+    lo = Vec3(1e300, 1e300, 1e300);
+    hi = Vec3(-1e300, -1e300, -1e300);
+    for (const Surface &s : surfaces) {
+        Vec3 a, b;
+        if (!s.grid_bounds(surfaces.size() > 1 ? 17 : 65, a, b)) return false;
+        for (int k = 0; k < 3; ++k) {
+            lo[k] = std::min(lo[k], a[k]);
+            hi[k] = std::max(hi[k], b[k]);
+        }
+    }
+    return true;
+}
+
 } // namespace vecsurf

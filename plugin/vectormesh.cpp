@@ -112,18 +112,11 @@ public:
     // =============================================================
 
     static double figure_diagonal(const Figure &fig) {
-        vecsurf::Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
-        for (const auto &s : fig.surfaces) {
-            vecsurf::Vec3 a, b;
-            if (!s.grid_bounds(fig.surfaces.size() > 1 ? 9 : 65, a, b))
-                Throw("vectormesh: the surface is not finite everywhere on its parameter "
-                      "ranges: an expression is undefined there. Restrict "
-                      "u_min/u_max/v_min/v_max");
-            for (int k = 0; k < 3; ++k) {
-                lo[k] = std::min(lo[k], a[k]);
-                hi[k] = std::max(hi[k], b[k]);
-            }
-        }
+        vecsurf::Vec3 lo, hi;
+        if (!vecsurf::figure_bounds(fig.surfaces, lo, hi))
+            Throw("vectormesh: the surface is not finite everywhere on its parameter "
+                  "ranges: an expression is undefined there. Restrict "
+                  "u_min/u_max/v_min/v_max");
         return vecsurf::norm(hi - lo);
     }
 

@@ -329,8 +329,6 @@ public:
             r[7] = (float) (s.v_max - s.v_min);
         }
         m_is_patches = n > 0 && surfaces[0].is_patch;
-        m_max_registers = 0;
-        for (const auto &s : surfaces) m_max_registers = std::max(m_max_registers, s.program.size());
         if (m_is_patches) {
             // The interaction evaluates every patch at the highest degree:
             // degree elevation is exact, and one traced evaluation serves all
@@ -357,7 +355,7 @@ public:
 
     double bbox_diagonal_estimate() const {
         vecsurf::Vec3 lo, hi;
-        if (!figure_bounds(lo, hi))
+        if (!vecsurf::figure_bounds(m_figure.surfaces, lo, hi))
             throw vecsurf::TreeError(
                 "the surface is not finite everywhere on its parameter ranges: an "
                 "expression is undefined there (sqrt or log of a negative value, "
@@ -900,22 +898,6 @@ private:
         return dr::select(singular, dr::cross(K.fu, K.fv), N);
     }
 
-    /// Bounds of the figure on a grid per surface (65 x 65 for one surface, 17 x 17
-    /// per surface of a figure); false if it is not finite somewhere.
-    bool figure_bounds(vecsurf::Vec3 &lo, vecsurf::Vec3 &hi) const {
-        lo = vecsurf::Vec3(1e300, 1e300, 1e300);
-        hi = vecsurf::Vec3(-1e300, -1e300, -1e300);
-        for (const auto &s : m_figure.surfaces) {
-            vecsurf::Vec3 a, b;
-            if (!s.grid_bounds(m_figure.surfaces.size() > 1 ? 17 : 65, a, b)) return false;
-            for (int k = 0; k < 3; ++k) {
-                lo[k] = std::min(lo[k], a[k]);
-                hi[k] = std::max(hi[k], b[k]);
-            }
-        }
-        return true;
-    }
-
     /// The source of gamma and min_distance, and the figure's world bounds (what
     /// the package's loader measures viewing distances to).
     std::string accuracy_string() const {
@@ -923,7 +905,7 @@ private:
         if (!m_accuracy_source.empty())
             oss << "  accuracy_source = \"" << m_accuracy_source << "\"," << std::endl;
         vecsurf::Vec3 lo, hi;
-        if (figure_bounds(lo, hi))
+        if (vecsurf::figure_bounds(m_figure.surfaces, lo, hi))
             oss << "  surface_bounds = [" << lo.x << ", " << lo.y << ", " << lo.z << "] - ["
                 << hi.x << ", " << hi.y << ", " << hi.z << "]," << std::endl;
         return oss.str();
@@ -1036,7 +1018,6 @@ private:
     Float64Buffer m_control_buf;
     bool m_is_patches = false;
     int m_deg_u = 0, m_deg_v = 0;
-    size_t m_max_registers = 0;
     bool m_compute_all = false;  ///< fill every field whatever the ray flags ask
 
     MI_TRAVERSE_CB(Base)
