@@ -18,6 +18,7 @@
 #pragma once
 
 #include "classification_tree.h"
+#include "lanes.h"
 
 namespace vecsurf {
 
@@ -27,35 +28,54 @@ namespace vecsurf {
 struct Counters {
     uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fails = 0, packets = 0,
              lanes = 0, beyond = 0, outside = 0;
+    uint64_t groups = 0, piece_groups = 0, newton_groups = 0, eval_groups = 0;  ///< side-by-side runs
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++counters.x)
+#define VECSURF_COUNT_LANES(x, mask) (counters.x += lanes_count(mask))
 #else
 #define VECSURF_COUNT(x) ((void) 0)
+#define VECSURF_COUNT_LANES(x, mask) ((void) 0)
 #endif
 
-struct RayD {
-    Vec3 o, d;
-    double maxt;
+/// A ray, or a packet of rays (T a dr::Packet<double, W>).
+template <typename T> struct RayT {
+    Vec3T<T> o, d;
+    T maxt;
 };
+using RayD = RayT<double>;
 
-struct Hit {
-    double t = std::numeric_limits<double>::infinity();
-    double u = 0, v = 0;
-    double u_unwrapped = 0, v_unwrapped = 0;  ///< as the iteration left them
+template <typename T> struct HitT {
+    T t = T(std::numeric_limits<double>::infinity());
+    T u = T(0.0), v = T(0.0);
+    T u_unwrapped = T(0.0), v_unwrapped = T(0.0);  ///< as the iteration left them
     uint32_t domain = 0;
-    bool valid() const { return t < std::numeric_limits<double>::infinity(); }
+    LaneMask<T> valid() const { return t < std::numeric_limits<double>::infinity(); }
 };
+using Hit = HitT<double>;
 
-/// Ray against box; returns the parameter interval, empty if tmin > tmax.
-inline void clip_box(const RayD &r, const Vec3 &inv_d, const Box &b, double &tmin, double &tmax) {
+template <typename M, typename T> HitT<T> select(const M &m, const HitT<T> &a, const HitT<T> &b) {
+    HitT<T> r;
+    r.t = select(m, a.t, b.t);
+    r.u = select(m, a.u, b.u);
+    r.v = select(m, a.v, b.v);
+    r.u_unwrapped = select(m, a.u_unwrapped, b.u_unwrapped);
+    r.v_unwrapped = select(m, a.v_unwrapped, b.v_unwrapped);
+    r.domain = a.domain;
+    return r;
+}
+
+/// Ray against box: narrows [tmin, tmax]; empty if tmin > tmax afterwards.
+template <typename T>
+void clip_box(const RayT<T> &r, const Vec3T<T> &inv_d, const Box &b, T &tmin, T &tmax) {
     for (int a = 0; a < 3; ++a) {
-        double inv = inv_d[a];
-        double t0 = (b.lo[a] - r.o[a]) * inv, t1 = (b.hi[a] - r.o[a]) * inv;
-        if (inv < 0) std::swap(t0, t1);
+        T inv = inv_d[a];
+        T t0 = (b.lo[a] - r.o[a]) * inv, t1 = (b.hi[a] - r.o[a]) * inv;
+        LaneMask<T> flip = inv < 0.0;
+        T near = select(flip, t1, t0), far = select(flip, t0, t1);
         // NaN (origin on a face of a zero direction component) keeps the interval
-        tmin = t0 > tmin ? t0 : tmin;
-        tmax = t1 < tmax ? t1 : tmax;
+        tmin = select(near > tmin, near, tmin);
+        tmax = select(far < tmax, far, tmax);
     }
 }
 
@@ -63,90 +83,129 @@ class DomainIteration {
 public:
     static constexpr int MaxNewtonSteps = 12;
 
-    DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) { }
+    DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) {
+        m_bounds.reserve(tree.domains.size());
+        for (size_t d = 0; d < tree.domains.size(); ++d)
+            m_bounds.emplace_back(tree.primitive_bounds(d));
+    }
 
-    /// The nearest root of o + t d = F(u, v) inside domain `index`, t in [0, maxt].
+    /// The lanes of a packet of single-precision rays that may reach a piece of
+    /// domain `index`: all of them at once against its primitive bounds, before
+    /// any lane is taken to double. Conservative: the bounds are rounded
+    /// outwards and the test allows for single-precision rounding of t.
+    template <typename FloatP, typename Ray3fP>
+    dr::mask_t<FloatP> may_hit(const Ray3fP &ray, uint32_t index, dr::mask_t<FloatP> active) const {
+        const Boxf &b = m_bounds[index];
+        FloatP tmin(0.f), tmax = ray.maxt;
+        for (int a = 0; a < 3; ++a) {
+            FloatP inv = 1.f / ray.d[a];
+            FloatP t0 = (b.lo[a] - ray.o[a]) * inv, t1 = (b.hi[a] - ray.o[a]) * inv;
+            dr::mask_t<FloatP> flip = inv < 0.f;
+            FloatP near = dr::select(flip, t1, t0), far = dr::select(flip, t0, t1);
+            tmin = dr::select(near > tmin, near, tmin);
+            tmax = dr::select(far < tmax, far, tmax);
+        }
+        return active && tmin <= tmax + 1e-6f * (dr::abs(tmin) + dr::abs(tmax));
+    }
+
+    /// The nearest root of o + t d = F(u, v) inside domain `index`, t in [0, maxt],
+    /// for one ray (T = double) or for the lanes of a packet set in `live`.
     /// With `any_hit` (shadow rays) the first root found is returned.
-    Hit intersect_domain(const RayD &ray, uint32_t index, bool any_hit = false) const {
-        Hit best;
-        VECSURF_COUNT(domains);
+    template <typename T>
+    HitT<T> intersect_domain(const RayT<T> &ray, uint32_t index, bool any_hit = false,
+                             LaneMask<T> live = true) const {
+        using M = LaneMask<T>;
+        HitT<T> best;
+        VECSURF_COUNT_LANES(domains, live);
+        VECSURF_COUNT(groups);
         const Domain &dom = m_tree.domains[index];
-        double ta = 0, tb = ray.maxt;
+        T ta = T(0.0), tb = ray.maxt;
         Box box = dom.box.expanded(m_tree.margin);
-        Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
+        Vec3T<T> inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
         clip_box(ray, inv_d, box, ta, tb);
-        if (!(ta <= tb)) return best;
+        M active = live && ta <= tb;
+        if (lanes_none(active)) return best;
 
-        Frame f;
+        FrameT<T> f;
         bool have_frame = false;  // built for the first piece the ray reaches
-        double len_d = norm(ray.d), separation = 1e-7 * m_tree.scale / len_d;
-        for (uint32_t q = 0; q < dom.piece_count; ++q) {
+        T len_d = norm(ray.d), separation = 1e-7 * m_tree.scale / len_d;
+        for (uint32_t q = 0; q < dom.piece_count && lanes_any(active); ++q) {
             const Piece &pc = m_tree.pieces[m_tree.piece_index[dom.piece_begin + q]];
             // Cull by the piece's bounds; seed on the ray's stretch in the bounds
             // grown by the margin (a grazing ray's roots may lie just outside
             // the stretch through the tight bounds, where Newton is poorly posed)
-            double pa = ta, pb = std::min(tb, best.t);
+            T pa = ta, pb = select(best.t < tb, best.t, tb);
             clip_box(ray, inv_d, Box(pc.aabb), pa, pb);
-            if (!(pa <= pb) || !clip_slab(ray, pc, pa, pb)) continue;
+            M m = active && pa <= pb;
+            if (lanes_any(m)) m = m && clip_slab(ray, pc, pa, pb);
+            if (lanes_none(m)) continue;
             pa = ta;
-            pb = std::min(tb, best.t);
+            pb = select(best.t < tb, best.t, tb);
             clip_box(ray, inv_d, Box(pc.aabb).expanded(m_tree.margin), pa, pb);
             clip_slab(ray, pc, pa, pb, m_tree.margin);
-            VECSURF_COUNT(pieces);
+            VECSURF_COUNT_LANES(pieces, m);
+            VECSURF_COUNT(piece_groups);
 
             if (!have_frame) {
                 f = frame(ray.d);
                 have_frame = true;
             }
-            Model model(ray, f, pc);
-            Hit h;
+            Model<T> model(ray, f, pc);
+            HitT<T> h;
             /* A ray steeper than the piece's normal cone crosses it at most once
                (the piece is a graph over the plane of n0): a root found outside
                the ray's range or the domain settles the piece. Only rays within
                the cone of tangency need more seeds. */
-            bool single = std::abs(dot(ray.d, pc.n0)) > (double) pc.sin_spread * len_d;
-            int patience = single ? 2 : 4;
-            Status st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience,
-                               single);
-            if (st == Status::Diverged || (st == Status::Elsewhere && !single)) {
-                st = newton(ray, f, pc, model.seed(ray, pc, pa), box, h, patience, single);
-                if (st == Status::Diverged || (st == Status::Elsewhere && !single))
-                    st = newton(ray, f, pc, model.seed(ray, pc, pb), box, h, patience, single);
+            M single = lane_abs(dot(ray.d, pc.n0)) > (double) pc.sin_spread * len_d;
+            T patience = select(single, T(2.0), T(4.0));
+            Outcome<T> st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, m,
+                                   patience, single);
+            for (const T *tseed : { &pa, &pb }) {
+                M retry = m && !st.hit && (!st.elsewhere || !single);
+                if (lanes_none(retry)) break;
+                Outcome<T> again = newton(ray, f, pc, model.seed(ray, pc, *tseed), box, h, retry,
+                                          patience, single);
+                st.hit = select(retry, again.hit, st.hit);
+                st.elsewhere = select(retry, again.elsewhere, st.elsewhere);
             }
-            if (st != Status::Hit && !single && pc.singular) {
+            if (pc.singular) {
                 // A grazing ray that none of the seeds on it reached, on a piece
                 // around a singular point (where the model is poor and Newton's
                 // basins are small): seeds spread over the piece
-                for (int k = 0; k < 9 && st != Status::Hit; ++k) {
+                for (int k = 0; k < 9; ++k) {
+                    M retry = m && !st.hit && !single;
+                    if (lanes_none(retry)) break;
                     double su = (0.5 + k % 3) / 3.0, sv = (0.5 + k / 3) / 3.0;
-                    st = newton(ray, f, pc, { pc.u0 + su * (pc.u1 - pc.u0),
-                                              pc.v0 + sv * (pc.v1 - pc.v0) }, box, h, patience);
+                    std::pair<T, T> uv0{ T(pc.u0 + su * (pc.u1 - pc.u0)),
+                                         T(pc.v0 + sv * (pc.v1 - pc.v0)) };
+                    Outcome<T> again = newton(ray, f, pc, uv0, box, h, retry, patience);
+                    st.hit = select(retry, again.hit, st.hit);
                 }
             }
-            bool found = st == Status::Hit;
-            if (found && !any_hit && h.t > pa + separation && !single) {
+            M second = m && st.hit && !single && h.t > pa + separation;
+            if (!any_hit && lanes_any(second)) {
                 // The ray is within the piece's normal cone of tangency, so it may
                 // cross the piece again before the root found: look from the entry
                 // and from halfway to that root. Seeds are projected through the
                 // tangent plane at the root found: the model would send a seed
                 // between two close roots to either of them.
-                Hit h2;
-                double t1 = h.t;
-                SurfacePoint at = m_s[pc.surface].eval(h.u_unwrapped, h.v_unwrapped);
-                for (double ts : { pa, 0.5 * (pa + t1) })
-                    if (newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
-                               patience) == Status::Hit &&
-                        h2.t < t1 - separation) {
-                        h = h2;
-                        break;
-                    }
+                T t1 = h.t;
+                SurfacePointT<T> at = m_s[pc.surface].eval(h.u_unwrapped, h.v_unwrapped);
+                for (T ts : { pa, 0.5 * (pa + t1) }) {
+                    if (lanes_none(second)) break;
+                    HitT<T> h2;
+                    M found = newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
+                                     second, patience).hit;
+                    M take = second && found && h2.t < t1 - separation;
+                    h = select(take, h2, h);
+                    second = second && !take;
+                }
             }
-            if (h.t < best.t) {
-                best = h;
-                best.domain = index;
-                if (any_hit) break;
-            }
+            M better = m && st.hit && h.t < best.t;
+            best = select(better, h, best);
+            if (any_hit) active = active && !better;
         }
+        best.domain = index;
         return best;
     }
 
@@ -159,48 +218,47 @@ public:
     }
 
 private:
-    struct Frame {
-        Vec3 e1, e2;
+    template <typename T> struct FrameT {
+        Vec3T<T> e1, e2;
     };
-    friend struct Model;
 
-    static Frame frame(const Vec3 &d) {
-        // Two unit vectors perpendicular to d (Frisvad/Duff et al. basis)
-        double len = norm(d);
-        Vec3 n = d * (1.0 / len);
-        double sign = std::copysign(1.0, n.z);
-        double a = -1.0 / (sign + n.z), b = n.x * n.y * a;
-        return { Vec3(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x),
-                 Vec3(b, sign + n.y * n.y * a, -n.y) };
+    /// Two unit vectors perpendicular to d (Frisvad/Duff et al. basis)
+    template <typename T> static FrameT<T> frame(const Vec3T<T> &d) {
+        T inv_len = 1.0 / norm(d);
+        Vec3T<T> n = d * inv_len;
+        T sign = select(n.z < 0.0, T(-1.0), T(1.0));
+        T a = -1.0 / (sign + n.z), b = n.x * n.y * a;
+        return { Vec3T<T>(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x),
+                 Vec3T<T>(b, sign + n.y * n.y * a, -n.y) };
     }
 
     /// The ray's interval inside the slab h0 - grow <= n0 . x <= h1 + grow of the piece.
-    static bool clip_slab(const RayD &r, const Piece &pc, double &pa, double &pb,
-                          double grow = 0) {
+    template <typename T>
+    static LaneMask<T> clip_slab(const RayT<T> &r, const Piece &pc, T &pa, T &pb, double grow = 0) {
         if (pc.n0.x == 0 && pc.n0.y == 0 && pc.n0.z == 0) return true;
-        double ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0);
+        T ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0);
         double h0 = pc.h0 - grow, h1 = pc.h1 + grow;
-        if (hd == 0) return ho >= h0 && ho <= h1;
-        double t0 = (h0 - ho) / hd, t1 = (h1 - ho) / hd;
-        if (t0 > t1) std::swap(t0, t1);
-        pa = std::max(pa, t0);
-        pb = std::min(pb, t1);
-        return pa <= pb;
+        T t0 = (h0 - ho) / hd, t1 = (h1 - ho) / hd;
+        LaneMask<T> parallel = hd == 0.0, flip = t0 > t1;
+        T near = select(flip, t1, t0), far = select(flip, t0, t1);
+        pa = select(!parallel && near > pa, near, pa);
+        pb = select(!parallel && far < pb, far, pb);
+        return select(parallel, ho >= h0 && ho <= h1, pa <= pb);
     }
 
     /// The piece's quadratic Taylor model in the ray's frame: the seeds are
     /// found on it (cheap: no formula involved), then polished on the formula.
-    struct Model {
-        double a0[2], au[2], av[2], auu[2], auv[2], avv[2];
+    template <typename T> struct Model {
+        T a0[2], au[2], av[2], auu[2], auv[2], avv[2];
         double gram_a, gram_b, gram_d, gram_det;  // [F_u F_v]^T [F_u F_v] at the centre
 
-        Model(const RayD &r, const Frame &f, const Piece &pc) {
+        Model(const RayT<T> &r, const FrameT<T> &f, const Piece &pc) {
             gram_a = dot(pc.fu, pc.fu);
             gram_b = dot(pc.fu, pc.fv);
             gram_d = dot(pc.fv, pc.fv);
             gram_det = gram_a * gram_d - gram_b * gram_b;
-            Vec3 w = pc.pc - r.o;
-            const Vec3 *e[2] = { &f.e1, &f.e2 };
+            Vec3T<T> w = Vec3T<T>(pc.pc) - r.o;
+            const Vec3T<T> *e[2] = { &f.e1, &f.e2 };
             for (int k = 0; k < 2; ++k) {
                 a0[k] = dot(*e[k], w);
                 au[k] = dot(*e[k], pc.fu);
@@ -213,56 +271,76 @@ private:
 
         /// Map the ray point at t to (u, v) through the linearization, then
         /// take three Newton steps on the model.
-        std::pair<double, double> seed(const RayD &r, const Piece &pc, double t) const {
-            Vec3 q = r.o + r.d * t - pc.pc;
-            double x = dot(pc.fu, q), y = dot(pc.fv, q), du = 0, dv = 0;
+        std::pair<T, T> seed(const RayT<T> &r, const Piece &pc, const T &t) const {
+            Vec3T<T> q = r.o + r.d * t - Vec3T<T>(pc.pc);
+            T x = dot(q, pc.fu), y = dot(q, pc.fv), du = T(0.0), dv = T(0.0);
             if (std::abs(gram_det) > 0) {
                 du = (gram_d * x - gram_b * y) / gram_det;
                 dv = (gram_a * y - gram_b * x) / gram_det;
             }
             double hu = pc.u1 - pc.u0, hv = pc.v1 - pc.v0;
+            LaneMask<T> going = true;
             for (int it = 0; it < 3; ++it) {
-                double g[2], ju[2], jv[2];
+                T g[2], ju[2], jv[2];
                 for (int k = 0; k < 2; ++k) {
                     g[k] = a0[k] + au[k] * du + av[k] * dv +
                            0.5 * (auu[k] * du * du + avv[k] * dv * dv) + auv[k] * du * dv;
                     ju[k] = au[k] + auu[k] * du + auv[k] * dv;
                     jv[k] = av[k] + auv[k] * du + avv[k] * dv;
                 }
-                double det = ju[0] * jv[1] - jv[0] * ju[1];
-                if (!(std::abs(det) > 0)) break;
-                du = clamp(du - (jv[1] * g[0] - jv[0] * g[1]) / det, -hu, hu);
-                dv = clamp(dv - (-ju[1] * g[0] + ju[0] * g[1]) / det, -hv, hv);
+                T det = ju[0] * jv[1] - jv[0] * ju[1];
+                going = going && lane_abs(det) > 0.0;
+                if (lanes_none(going)) break;
+                du = select(going, clamp(du - (jv[1] * g[0] - jv[0] * g[1]) / det, -hu, hu), du);
+                dv = select(going, clamp(dv - (-ju[1] * g[0] + ju[0] * g[1]) / det, -hv, hv), dv);
             }
             return { clamp(pc.cu + du, pc.u0, pc.u1), clamp(pc.cv + dv, pc.v0, pc.v1) };
         }
     };
 
     /// (u, v) of the point nearest to P on the tangent plane at a root.
-    static std::pair<double, double> project(const SurfacePoint &at, const Hit &h, const Vec3 &P,
-                                             const Piece &pc) {
-        double a = dot(at.fu, at.fu), b = dot(at.fu, at.fv), d = dot(at.fv, at.fv);
-        double det = a * d - b * b;
-        if (!(std::abs(det) > 0)) return { h.u_unwrapped, h.v_unwrapped };
-        Vec3 q = P - at.p;
-        double x = dot(at.fu, q), y = dot(at.fv, q);
-        double du = (d * x - b * y) / det, dv = (a * y - b * x) / det;
-        return { clamp(h.u_unwrapped + du, pc.u0, pc.u1), clamp(h.v_unwrapped + dv, pc.v0, pc.v1) };
+    template <typename T>
+    static std::pair<T, T> project(const SurfacePointT<T> &at, const HitT<T> &h,
+                                   const Vec3T<T> &P, const Piece &pc) {
+        T a = dot(at.fu, at.fu), b = dot(at.fu, at.fv), d = dot(at.fv, at.fv);
+        T det = a * d - b * b;
+        LaneMask<T> ok = lane_abs(det) > 0.0;
+        Vec3T<T> q = P - at.p;
+        T x = dot(at.fu, q), y = dot(at.fv, q);
+        T du = (d * x - b * y) / det, dv = (a * y - b * x) / det;
+        return { select(ok, clamp(h.u_unwrapped + du, pc.u0, pc.u1), h.u_unwrapped),
+                 select(ok, clamp(h.v_unwrapped + dv, pc.v0, pc.v1), h.v_unwrapped) };
     }
 
-    static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+    template <typename T> static T clamp(const T &x, double lo, double hi) {
+        return select(x < lo, T(lo), select(x > hi, T(hi), x));
+    }
 
-    /// The outcome of one Newton run.
-    enum class Status { Hit, Elsewhere, Diverged };
+    /// The outcome of one Newton run, per lane: a root in the domain and in
+    /// [0, maxt] (hit), a root outside them (elsewhere), or neither (no root
+    /// from this seed).
+    template <typename T> struct Outcome {
+        LaneMask<T> hit, elsewhere;
+    };
 
-    /// Newton from one seed. Hit: a root in the domain and in [0, maxt];
-    /// Elsewhere: a root, but outside them; Diverged: no root from this seed.
-    /// `patience`: how many steps in a row may fail to lower the residual.
-    /// `unique`: the ray crosses the piece at most once, so a root predicted
-    /// to lie outside [0, maxt] or the domain settles the run early.
-    Status newton(const RayD &r, const Frame &f, const Piece &pc, std::pair<double, double> uv0,
-                  const Box &box, Hit &out, int patience, bool unique = false) const {
-        VECSURF_COUNT(newton);
+    /// p in the box grown by `grow` (a number, or one per lane).
+    template <typename T, typename G>
+    static LaneMask<T> contains(const Box &b, const Vec3T<T> &p, const G &grow) {
+        return p.x >= b.lo.x - grow && p.x <= b.hi.x + grow && p.y >= b.lo.y - grow &&
+               p.y <= b.hi.y + grow && p.z >= b.lo.z - grow && p.z <= b.hi.z + grow;
+    }
+
+    /// Newton from one seed, on the lanes set in `live`; writes `out` where it
+    /// hits. `patience`: how many steps in a row may fail to lower the
+    /// residual. `unique`: the ray crosses the piece at most once, so a root
+    /// predicted to lie outside [0, maxt] or the domain settles the run early.
+    template <typename T>
+    Outcome<T> newton(const RayT<T> &r, const FrameT<T> &f, const Piece &pc, std::pair<T, T> uv0,
+                      const Box &box, HitT<T> &out, LaneMask<T> live, const T &patience,
+                      LaneMask<T> unique = false) const {
+        using M = LaneMask<T>;
+        VECSURF_COUNT_LANES(newton, live);
+        VECSURF_COUNT(newton_groups);
         const Surface &S = m_s[pc.surface];
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
@@ -272,78 +350,97 @@ private:
         if (!S.wrap_v) { vlo = std::max(vlo, S.v_min); vhi = std::min(vhi, S.v_max); }
 
         const double quadratic = 1e-5 * m_tree.scale;
-        SurfacePoint sp;
-        double ue = u, ve = v;      // where sp was evaluated
-        double g = 0, g_best = std::numeric_limits<double>::infinity();
-        int worse = 0;
-        bool converged = false;
-        for (int it = 0; it < MaxNewtonSteps; ++it) {
-            VECSURF_COUNT(evals);
-            sp = S.eval(u, v);
-            ue = u;
-            ve = v;
-            Vec3 w = sp.p - r.o;
-            double g1 = dot(f.e1, w), g2 = dot(f.e2, w);
-            g = std::sqrt(g1 * g1 + g2 * g2);
+        SurfacePointT<T> sp;
+        T ue = u, ve = v;  // where sp was evaluated
+        T g = T(0.0), g_best = T(std::numeric_limits<double>::infinity()), worse = T(0.0);
+        M done = !live, converged = false, elsewhere = false, diverged = false;
+        for (int it = 0; it < MaxNewtonSteps && !lanes_all(done); ++it) {
+            VECSURF_COUNT_LANES(evals, !done);
+            VECSURF_COUNT(eval_groups);
+            M act = !done;
+            SurfacePointT<T> e = S.eval(u, v);
+            sp.p = select(act, e.p, sp.p);
+            sp.fu = select(act, e.fu, sp.fu);
+            sp.fv = select(act, e.fv, sp.fv);
+            ue = select(act, u, ue);
+            ve = select(act, v, ve);
+            Vec3T<T> w = e.p - r.o;
+            T g1 = dot(f.e1, w), g2 = dot(f.e2, w), gn = lane_sqrt(g1 * g1 + g2 * g2);
+            g = select(act, gn, g);
             // A miss: the residual stops falling (Newton converges monotonically
             // near a root; away from one it wanders)
-            if (g < g_best) { g_best = g; worse = 0; }
-            else if (++worse >= patience) break;
-            double j11 = dot(f.e1, sp.fu), j12 = dot(f.e1, sp.fv),
-                   j21 = dot(f.e2, sp.fu), j22 = dot(f.e2, sp.fv);
-            double det = j11 * j22 - j12 * j21;
-            if (!(std::abs(det) > 0)) break;
-            double du = -(j22 * g1 - j12 * g2) / det, dv = -(-j21 * g1 + j11 * g2) / det;
-            double step = std::abs(du) * norm(sp.fu) + std::abs(dv) * norm(sp.fv);
-            double nu = clamp(u + du, ulo, uhi), nv = clamp(v + dv, vlo, vhi);
-            if (step <= quadratic && nu == u + du && nv == v + dv) {
+            M better = gn < g_best;
+            g_best = select(act && better, gn, g_best);
+            worse = select(act && !better, worse + 1.0, select(act, T(0.0), worse));
+            done = done || (act && !better && worse >= patience);
+            T j11 = dot(f.e1, e.fu), j12 = dot(f.e1, e.fv), j21 = dot(f.e2, e.fu),
+              j22 = dot(f.e2, e.fv);
+            T det = j11 * j22 - j12 * j21;
+            done = done || !(lane_abs(det) > 0.0);
+            act = !done;
+            if (lanes_none(act)) break;
+            T du = -(j22 * g1 - j12 * g2) / det, dv = -(-j21 * g1 + j11 * g2) / det;
+            T step = lane_abs(du) * norm(e.fu) + lane_abs(dv) * norm(e.fv);
+            T nu = clamp(u + du, ulo, uhi), nv = clamp(v + dv, vlo, vhi);
+            M free = nu == u + du && nv == v + dv;
+            M conv = act && step <= quadratic && free;
+            if (lanes_any(conv)) {
                 // In Newton's quadratic regime the error after this step is
                 // about step^2 / scale: take it, and F by its linearization
-                ue = nu;
-                ve = nv;
-                sp.p = sp.p + sp.fu * du + sp.fv * dv;
-                converged = true;
-                break;
+                ue = select(conv, nu, ue);
+                ve = select(conv, nv, ve);
+                sp.p = select(conv, e.p + e.fu * du + e.fv * dv, sp.p);
+                converged = converged || conv;
+                done = done || conv;
+                act = !done;
             }
-            if (unique && nu == u + du && nv == v + dv) {
+            M predict = act && unique && free;
+            if (lanes_any(predict)) {
                 /* Where the root will be: after this step Newton's error is at
                    most about kappa step^2 (kappa bounds the piece's curvature;
                    a factor 16 for safety). A root that is surely behind the
                    origin (a ray spawned from the surface), beyond maxt, or
                    outside the domain needs no more steps. */
-                double err = 16.0 * (double) pc.kappa * step * step + 1e-7 * m_tree.scale;
-                Vec3 p1 = sp.p + sp.fu * du + sp.fv * dv;
-                double dd = dot(r.d, r.d), t1 = dot(p1 - r.o, r.d) / dd,
-                       tol = err / std::sqrt(dd);
-                if (err < 0.5 * step &&
-                    (t1 < -tol || t1 > r.maxt + tol || !box.expanded(err).contains(p1))) {
-                    VECSURF_COUNT(beyond);
-                    return Status::Elsewhere;
-                }
+                T err = 16.0 * (double) pc.kappa * step * step + 1e-7 * m_tree.scale;
+                Vec3T<T> p1 = e.p + e.fu * du + e.fv * dv;
+                T dd = dot(r.d, r.d), t1 = dot(p1 - r.o, r.d) / dd, tol = err / lane_sqrt(dd);
+                M away = predict && err < 0.5 * step &&
+                         (t1 < -tol || t1 > r.maxt + tol || !contains(box, p1, err));
+                VECSURF_COUNT_LANES(beyond, away);
+                elsewhere = elsewhere || away;
+                done = done || away;
+                act = !done;
             }
-            if (nu == u && nv == v) break;  // pinned at the border, no progress
-            u = nu;
-            v = nv;
-            if (!std::isfinite(u) || !std::isfinite(v)) return Status::Diverged;
+            done = done || (act && nu == u && nv == v);  // pinned at the border, no progress
+            act = !done;
+            u = select(act, nu, u);
+            v = select(act, nv, v);
+            M blown = act && !(lane_isfinite(u) && lane_isfinite(v));
+            diverged = diverged || blown;
+            done = done || blown;
         }
         // Not converged: accept the last evaluated point only if it lies on the
         // ray to float precision (a root found while the step stayed large)
-        if (!converged && !(g <= 1e-7 * m_tree.scale)) {
-            VECSURF_COUNT(fails);
-            return Status::Diverged;
+        M ok = live && !elsewhere && !diverged;
+        M failed = ok && !converged && !(g <= 1e-7 * m_tree.scale);
+        VECSURF_COUNT_LANES(fails, failed);
+        ok = ok && !failed;
+        T t = dot(sp.p - r.o, r.d) / dot(r.d, r.d);
+        M in_range = t >= 0.0 && t <= r.maxt;
+        VECSURF_COUNT_LANES(beyond, ok && !in_range);
+        M in_box = contains(box, sp.p, 0.0);
+        VECSURF_COUNT_LANES(outside, ok && in_range && !in_box);
+        elsewhere = elsewhere || (ok && !(in_range && in_box));
+        ok = ok && in_range && in_box;
+        VECSURF_COUNT_LANES(hits, ok);
+        if (lanes_any(ok)) {
+            out.t = select(ok, t, out.t);
+            out.u_unwrapped = select(ok, ue, out.u_unwrapped);
+            out.v_unwrapped = select(ok, ve, out.v_unwrapped);
+            out.u = select(ok, Surface::wrap(ue, S.wrap_u, S.u_min, S.u_max), out.u);
+            out.v = select(ok, Surface::wrap(ve, S.wrap_v, S.v_min, S.v_max), out.v);
         }
-        u = ue;
-        v = ve;
-        double t = dot(sp.p - r.o, r.d) / dot(r.d, r.d);
-        if (!(t >= 0 && t <= r.maxt)) { VECSURF_COUNT(beyond); return Status::Elsewhere; }
-        if (!box.contains(sp.p)) { VECSURF_COUNT(outside); return Status::Elsewhere; }
-        VECSURF_COUNT(hits);
-        out.t = t;
-        out.u_unwrapped = u;
-        out.v_unwrapped = v;
-        out.u = S.wrap_u_value(u);
-        out.v = S.wrap_v_value(v);
-        return Status::Hit;
+        return { ok, elsewhere && live };
     }
 
     void walk(const RayD &ray, uint32_t node, const Box &box, Hit &best) const {
@@ -367,6 +464,7 @@ private:
 
     const std::vector<Surface> &m_s;
     const Tree &m_tree;
+    std::vector<Boxf> m_bounds;  ///< primitive_bounds of each domain, for may_hit
 };
 
 } // namespace vecsurf

@@ -12,6 +12,7 @@
 
 #include "bezier.h"
 #include "expression.h"
+#include "lanes.h"
 
 #include <algorithm>
 #include <limits>
@@ -19,17 +20,31 @@
 
 namespace vecsurf {
 
-struct Vec3 {
-    double x = 0, y = 0, z = 0;
-    Vec3() = default;
-    Vec3(double x, double y, double z) : x(x), y(y), z(z) { }
-    double operator[](int i) const { return (&x)[i]; }
-    double &operator[](int i) { return (&x)[i]; }
-    Vec3 operator+(const Vec3 &b) const { return { x + b.x, y + b.y, z + b.z }; }
-    Vec3 operator-(const Vec3 &b) const { return { x - b.x, y - b.y, z - b.z }; }
-    Vec3 operator*(double s) const { return { x * s, y * s, z * s }; }
+/// A point or vector; T is double, or a packet of lanes (see lanes.h).
+template <typename T> struct Vec3T {
+    T x = T(0.0), y = T(0.0), z = T(0.0);
+    Vec3T() = default;
+    Vec3T(const T &x, const T &y, const T &z) : x(x), y(y), z(z) { }
+    template <typename S, std::enable_if_t<!std::is_same_v<S, T>, int> = 0>
+    explicit Vec3T(const Vec3T<S> &a) : x(a.x), y(a.y), z(a.z) { }  // broadcast
+    T operator[](int i) const { return (&x)[i]; }
+    T &operator[](int i) { return (&x)[i]; }
+    Vec3T operator+(const Vec3T &b) const { return { x + b.x, y + b.y, z + b.z }; }
+    Vec3T operator-(const Vec3T &b) const { return { x - b.x, y - b.y, z - b.z }; }
+    Vec3T operator*(const T &s) const { return { x * s, y * s, z * s }; }
 };
-inline double dot(const Vec3 &a, const Vec3 &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+using Vec3 = Vec3T<double>;
+template <typename T> T dot(const Vec3T<T> &a, const Vec3T<T> &b) {
+    return a.x * b.x + a.y * b.y + a.z * b.z;
+}
+template <typename T, std::enable_if_t<!std::is_same_v<T, double>, int> = 0>
+T dot(const Vec3T<T> &a, const Vec3 &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+template <typename T, std::enable_if_t<!std::is_same_v<T, double>, int> = 0>
+T dot(const Vec3 &a, const Vec3T<T> &b) { return dot(b, a); }
+template <typename M, typename T>
+Vec3T<T> select(const M &m, const Vec3T<T> &a, const Vec3T<T> &b) {
+    return { select(m, a.x, b.x), select(m, a.y, b.y), select(m, a.z, b.z) };
+}
 
 /// Single-precision storage for what the tree keeps per piece (bounds are
 /// rounded outwards when stored, so they stay conservative).
@@ -39,7 +54,7 @@ struct Vec3f {
     explicit Vec3f(const Vec3 &v) : x((float) v.x), y((float) v.y), z((float) v.z) { }
     operator Vec3() const { return { x, y, z }; }
 };
-inline double dot(const Vec3 &a, const Vec3f &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+template <typename T> T dot(const Vec3T<T> &a, const Vec3f &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 inline float round_down(double x) {
     float f = (float) x;
     return (double) f > x ? std::nextafter(f, -std::numeric_limits<float>::infinity()) : f;
@@ -48,10 +63,10 @@ inline float round_up(double x) {
     float f = (float) x;
     return (double) f < x ? std::nextafter(f, std::numeric_limits<float>::infinity()) : f;
 }
-inline Vec3 cross(const Vec3 &a, const Vec3 &b) {
+template <typename T> Vec3T<T> cross(const Vec3T<T> &a, const Vec3T<T> &b) {
     return { a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x };
 }
-inline double norm(const Vec3 &a) { return std::sqrt(dot(a, a)); }
+template <typename T> T norm(const Vec3T<T> &a) { return lane_sqrt(dot(a, a)); }
 
 /// F_u x F_v counts as vanishing (a pole, an apex) below this fraction of
 /// |F_u| |F_v|; the normal is then taken this fraction of the ranges inside.
@@ -70,10 +85,15 @@ inline bool is_singular(const Vec3 &fu, const Vec3 &fv) {
            std::min(a, b) <= SingularLength * std::max(a, b);
 }
 
-/// F and its first derivatives at one parameter point, in world space.
-struct SurfacePoint {
-    Vec3 p, fu, fv;
+/// F and its first derivatives at one parameter point (per lane), in world space.
+template <typename T> struct SurfacePointT {
+    Vec3T<T> p, fu, fv;
 };
+using SurfacePoint = SurfacePointT<double>;
+
+/// The math evaluate() runs on for a lane type.
+template <typename T> struct LaneMathOf { using type = DrMath<T>; };
+template <> struct LaneMathOf<double> { using type = ScalarMath; };
 
 /// ... and its second derivatives.
 struct SurfacePoint2 : SurfacePoint {
@@ -113,6 +133,19 @@ struct Surface {
         return wrap_v && (v < v_min || v >= v_max) ? wrap(v, v_min, v_max) : v;
     }
 
+    /// The same on lanes (a parameter that wraps, into its range).
+    static double wrap(double x, bool wraps, double lo, double hi) {
+        return wraps && (x < lo || x >= hi) ? wrap(x, lo, hi) : x;
+    }
+    template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0>
+    static T wrap(const T &x, bool wraps, double lo, double hi) {
+        if (!wraps) return x;
+        double period = hi - lo;
+        T y = x - dr::floor((x - lo) * (1.0 / period)) * period;
+        y = dr::select(y >= hi, y - period, dr::select(y < lo, y + period, y));
+        return dr::select(x < lo || x >= hi, y, x);
+    }
+
     /// Object-space F, F_u, F_v (registers supplied by the caller).
     void eval_object(double u, double v, ScalarJet *regs, ScalarJet out[3]) const {
         if (is_patch)
@@ -121,12 +154,19 @@ struct Surface {
             evaluate<1, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs, out);
     }
 
-    /// World-space F, F_u, F_v at (u, v).
-    SurfacePoint eval(double u, double v) const {
-        thread_local std::vector<ScalarJet> regs;
+    /// World-space F, F_u, F_v at (u, v): one point, or a packet of lanes.
+    template <typename T> SurfacePointT<T> eval(const T &u, const T &v) const {
+        using J = Jet<T, 1, typename LaneMathOf<T>::type>;
+        thread_local std::vector<J> regs;
         if (regs.size() < program.size())
             regs.resize(program.size());
-        return eval(u, v, regs.data());
+        J out[3];
+        if (is_patch)
+            evaluate_bezier<1>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
+        else
+            evaluate<1, typename LaneMathOf<T>::type>(program, wrap(u, wrap_u, u_min, u_max),
+                                                      wrap(v, wrap_v, v_min, v_max), regs.data(), out);
+        return to_world_point(out);
     }
 
     /// Rows of constant u: begin_row(u) once, then eval_in_row(v) for each v
@@ -152,8 +192,9 @@ struct Surface {
         return to_world_point(out);
     }
 
-    SurfacePoint to_world_point(const ScalarJet out[3]) const {
-        SurfacePoint s;
+    template <typename T, int Order, typename M>
+    SurfacePointT<T> to_world_point(const Jet<T, Order, M> out[3]) const {
+        SurfacePointT<T> s;
         for (int i = 0; i < 3; ++i) {
             const double *m = to_world[i];
             s.p[i] = m[0] * out[0].v + m[1] * out[1].v + m[2] * out[2].v + m[3];

@@ -162,29 +162,6 @@ only, as Embree does. The ``cuda_*`` variants cannot trace it (see below).
         </shape>
  */
 
-template <typename Float_> struct JitMath {
-    using T = Float_;
-    static T sin(const T &x) { return dr::sin(x); }
-    static T cos(const T &x) { return dr::cos(x); }
-    static void sincos(const T &x, T &s, T &c) { std::tie(s, c) = dr::sincos(x); }
-    static T tan(const T &x) { return dr::tan(x); }
-    static T asin(const T &x) { return dr::asin(x); }
-    static T acos(const T &x) { return dr::acos(x); }
-    static T atan(const T &x) { return dr::atan(x); }
-    static T atan2(const T &y, const T &x) { return dr::atan2(y, x); }
-    static T sinh(const T &x) { return dr::sinh(x); }
-    static T cosh(const T &x) { return dr::cosh(x); }
-    static T tanh(const T &x) { return dr::tanh(x); }
-    static T exp(const T &x) { return dr::exp(x); }
-    static T log(const T &x) { return dr::log(x); }
-    static T sqrt(const T &x) { return dr::sqrt(x); }
-    static T abs(const T &x) { return dr::abs(x); }
-    static T sign(const T &x) { return dr::select(x < 0.f, T(-1.f), T(1.f)); }
-    static T select_lt(const T &a, const T &b, const T &x, const T &y) {
-        return dr::select(a < b, x, y);
-    }
-};
-
 template <typename Float, typename Spectrum>
 class VectorSurface final : public Shape<Float, Spectrum> {
 public:
@@ -197,6 +174,8 @@ public:
 
     /// Samples the default min_distance may use (see the parameter table).
     static constexpr uint64_t DefaultSampleBudget = 1ull << 21;
+    /// Lanes of an Embree packet that run the iteration side by side.
+    static constexpr uint32_t PacketWidth = 4;
 
 private:
     /// A surface's parameter ranges as the interaction reads them (see upload_figure).
@@ -529,27 +508,60 @@ public:
             // A direct call (Embree never calls the JIT version): walk the tree
             return intersect_tree_jit<FloatP>(ray, active);
         } else if constexpr (dr::is_array_v<FloatP>) {
-            // An Embree packet: the same scalar iteration, lane by lane
-            FloatP t = dr::Infinity<FloatP>;
-            Point2fP uv = dr::zeros<Point2fP>();
-            MaskP hit = false;
+            // An Embree packet: its live lanes, gathered PacketWidth at a time,
+            // run the iteration side by side
+            using D = dr::Packet<double, PacketWidth>;
+            constexpr uint32_t N = (uint32_t) dr::size_v<FloatP>;
 #if defined(VECSURF_COUNTERS)
             ++vecsurf::counters.packets;
+            vecsurf::counters.lanes += (uint64_t) dr::count(active);
 #endif
-            for (size_t i = 0; i < dr::size_v<FloatP>; ++i) {
-                if (!active.entry(i)) continue;
-#if defined(VECSURF_COUNTERS)
-                ++vecsurf::counters.lanes;
-#endif
-                vecsurf::RayD r = to_double(ray, i);
-                vecsurf::Hit h = m_iteration->intersect_domain(r, (uint32_t) prim_index, any_hit);
-                if (!h.valid()) continue;
-                t.entry(i) = (dr::scalar_t<FloatP>) h.t;
-                uv.x().entry(i) = (dr::scalar_t<FloatP>) h.u;
-                uv.y().entry(i) = (dr::scalar_t<FloatP>) h.v;
-                hit.entry(i) = true;
+            active = m_iteration->may_hit<FloatP>(ray, (uint32_t) prim_index, active);
+            if (dr::none(active))
+                return { active, dr::Infinity<FloatP>, dr::zeros<Point2fP>(),
+                         UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
+            // Through memory: o, d, maxt and the mask, one array each
+            alignas(64) float in[8][N], out[3][N];
+            for (int a = 0; a < 3; ++a) {
+                dr::store(in[a], ray.o[a]);
+                dr::store(in[3 + a], ray.d[a]);
             }
-            return { hit, t, uv, UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
+            dr::store(in[6], ray.maxt);
+            dr::store(in[7], dr::select(active, FloatP(1.f), FloatP(0.f)));
+            dr::store(out[0], dr::Infinity<FloatP>);
+            dr::store(out[1], dr::zeros<FloatP>());
+            dr::store(out[2], dr::zeros<FloatP>());
+            uint32_t lane[N], n = 0;
+            for (uint32_t i = 0; i < N; ++i)
+                if (in[7][i] != 0.f) lane[n++] = i;
+            for (uint32_t g = 0; g < n; g += PacketWidth) {
+                alignas(64) double gathered[8][PacketWidth];
+                for (uint32_t k = 0; k < PacketWidth; ++k) {
+                    // lanes past the end repeat the group's first ray, not live
+                    uint32_t i = lane[g + k < n ? g + k : g];
+                    for (int c = 0; c < 7; ++c) gathered[c][k] = (double) in[c][i];
+                    gathered[7][k] = g + k < n ? 1.0 : 0.0;
+                }
+                vecsurf::RayT<D> r;
+                for (int a = 0; a < 3; ++a) {
+                    r.o[a] = dr::load<D>(gathered[a]);
+                    r.d[a] = dr::load<D>(gathered[3 + a]);
+                }
+                r.maxt = dr::load<D>(gathered[6]);
+                dr::mask_t<D> live = dr::load<D>(gathered[7]) != 0.0;
+                vecsurf::HitT<D> h =
+                    m_iteration->intersect_domain(r, (uint32_t) prim_index, any_hit, live);
+                alignas(64) double found[3][PacketWidth];
+                dr::store(found[0], h.t);
+                dr::store(found[1], h.u);
+                dr::store(found[2], h.v);
+                for (uint32_t k = 0; k < PacketWidth && g + k < n; ++k)
+                    for (int c = 0; c < 3; ++c) out[c][lane[g + k]] = (float) found[c][k];
+            }
+            FloatP t = dr::load<FloatP>(out[0]);
+            MaskP hit = active && t < dr::Infinity<FloatP>;
+            return { hit, t, Point2fP(dr::load<FloatP>(out[1]), dr::load<FloatP>(out[2])),
+                     UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
         } else {
             if (!active)
                 return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
@@ -687,7 +699,10 @@ public:
             << " pieces " << vecsurf::counters.pieces << " newton " << vecsurf::counters.newton
             << " evals " << vecsurf::counters.evals << " hits " << vecsurf::counters.hits
             << " fails " << vecsurf::counters.fails << " beyond " << vecsurf::counters.beyond
-            << " outside " << vecsurf::counters.outside << "," << std::endl
+            << " outside " << vecsurf::counters.outside << " groups " << vecsurf::counters.groups
+            << " piece_groups " << vecsurf::counters.piece_groups << " newton_groups "
+            << vecsurf::counters.newton_groups << " eval_groups " << vecsurf::counters.eval_groups
+            << "," << std::endl
 #endif
             << "  to_world = " << string::indent(m_to_world, 13) << "," << std::endl
             << "  " << string::indent(get_children_string()) << std::endl
@@ -785,12 +800,12 @@ private:
     template <int Order>
     WorldJets world_jets(const Float &u, const Float &v, const UInt32 &surface,
                          Mask active) const {
-        using J = vecsurf::Jet<Float, Order, JitMath<Float>>;
+        using J = vecsurf::Jet<Float, Order, vecsurf::DrMath<Float>>;
         J out[3];
         if (m_is_patches) {
             // Bernstein sums in double: near a collapsed edge F_v is a small
             // difference of large terms
-            using J64 = vecsurf::Jet<Float64, Order, JitMath<Float64>>;
+            using J64 = vecsurf::Jet<Float64, Order, vecsurf::DrMath<Float64>>;
             J64 o[3];
             UInt32 base = surface * (uint32_t) (3 * (m_deg_u + 1) * (m_deg_v + 1));
             auto P = [&](int k, int a) {
@@ -816,12 +831,12 @@ private:
                 J o[3];
                 if constexpr (dr::is_jit_v<Float>) {
                     std::vector<J> regs(program.size());
-                    vecsurf::evaluate<Order, JitMath<Float>>(program, u, v, regs.data(), o);
+                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o);
                 } else {
                     if (surface_count() > 1 && surface != (uint32_t) k) continue;
                     thread_local std::vector<J> regs;  // no allocation per interaction
                     if (regs.size() < program.size()) regs.resize(program.size());
-                    vecsurf::evaluate<Order, JitMath<Float>>(program, u, v, regs.data(), o);
+                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o);
                 }
                 if (k == 0) {
                     for (int a = 0; a < 3; ++a) out[a] = o[a];
