@@ -46,6 +46,15 @@ struct Box {
     }
 };
 
+inline Box join(const Box &a, const Box &b) {
+    Box r;
+    for (int k = 0; k < 3; ++k) {
+        r.lo[k] = std::min(a.lo[k], b.lo[k]);
+        r.hi[k] = std::max(a.hi[k], b.hi[k]);
+    }
+    return r;
+}
+
 /// A box in single precision, rounded outwards.
 struct Boxf {
     float lo[3], hi[3];
@@ -158,28 +167,15 @@ struct Tree {
     TreeStats stats;
 
     /// Bounds of what domain `d` can report: its box (with the margin)
-    /// intersected with the bounds of its pieces.
-    Box primitive_bounds(size_t d) const {
-        const Domain &dom = domains[d];
-        Box b = dom.box.expanded(margin), u{ Vec3(1e300, 1e300, 1e300), Vec3(-1e300, -1e300, -1e300) };
-        for (uint32_t q = 0; q < dom.piece_count; ++q) {
-            Box a = pieces[piece_index[dom.piece_begin + q]].aabb;
-            for (int k = 0; k < 3; ++k) {
-                u.lo[k] = std::min(u.lo[k], a.lo[k]);
-                u.hi[k] = std::max(u.hi[k], a.hi[k]);
-            }
-        }
-        for (int k = 0; k < 3; ++k) {
-            b.lo[k] = std::max(b.lo[k], u.lo[k]);
-            b.hi[k] = std::min(b.hi[k], u.hi[k]);
-            if (b.lo[k] > b.hi[k]) b.lo[k] = b.hi[k];  // empty: a point, never hit
-        }
-        return b;
-    }
+    /// intersected with the bounds of its pieces (the Embree primitive's box).
+    std::vector<Boxf> bounds;
+
+    Box primitive_bounds(size_t d) const { return Box(bounds[d]); }
 
     uint64_t memory_bytes() const {
         return sizeof(Tree) + nodes.size() * sizeof(Node) + domains.size() * sizeof(Domain) +
-               pieces.size() * sizeof(Piece) + piece_index.size() * sizeof(uint32_t);
+               pieces.size() * sizeof(Piece) + piece_index.size() * sizeof(uint32_t) +
+               bounds.size() * sizeof(Boxf);
     }
 };
 
@@ -214,7 +210,8 @@ public:
         if (m_p.neighbors)
             include_face_neighbours();
         split_by_surface();
-        release_samples();          lap(5);
+        release_samples();
+        bound_domains();            lap(5);
         auto &st = m_tree.stats;
         st.nodes = m_tree.nodes.size();
         st.pieces = m_tree.pieces.size();
@@ -1031,6 +1028,26 @@ private:
         }
         T.domains.swap(out);
         T.piece_index.swap(index);
+    }
+
+    /// Tree::bounds: each domain's box (with the margin) met with its pieces' bounds.
+    void bound_domains() {
+        auto &T = m_tree;
+        T.bounds.clear();
+        T.bounds.reserve(T.domains.size());
+        for (size_t d = 0; d < T.domains.size(); ++d) {
+            const Domain &dom = T.domains[d];
+            Box u{ Vec3(1e300, 1e300, 1e300), Vec3(-1e300, -1e300, -1e300) };
+            for (uint32_t q = 0; q < dom.piece_count; ++q)
+                u = join(u, T.pieces[T.piece_index[dom.piece_begin + q]].aabb);
+            Box b = dom.box.expanded(T.margin);
+            for (int k = 0; k < 3; ++k) {
+                b.lo[k] = std::max(b.lo[k], u.lo[k]);
+                b.hi[k] = std::min(b.hi[k], u.hi[k]);
+                if (b.lo[k] > b.hi[k]) b.lo[k] = b.hi[k];  // empty: a point, never hit
+            }
+            T.bounds.emplace_back(b);
+        }
     }
 
     void leaves_overlapping(const Box &q, uint32_t node, std::vector<uint32_t> &out) const {

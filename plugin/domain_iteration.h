@@ -54,7 +54,7 @@ template <typename T> struct HitT {
 };
 using Hit = HitT<double>;
 
-template <typename M, typename T> HitT<T> select(const M &m, const HitT<T> &a, const HitT<T> &b) {
+template <typename M, typename T> VECSURF_INLINE HitT<T> select(const M &m, const HitT<T> &a, const HitT<T> &b) {
     HitT<T> r;
     r.t = select(m, a.t, b.t);
     r.u = select(m, a.u, b.u);
@@ -67,7 +67,7 @@ template <typename M, typename T> HitT<T> select(const M &m, const HitT<T> &a, c
 
 /// Ray against box: narrows [tmin, tmax]; empty if tmin > tmax afterwards.
 template <typename T>
-void clip_box(const RayT<T> &r, const Vec3T<T> &inv_d, const Box &b, T &tmin, T &tmax) {
+VECSURF_INLINE void clip_box(const RayT<T> &r, const Vec3T<T> &inv_d, const Box &b, T &tmin, T &tmax) {
     for (int a = 0; a < 3; ++a) {
         T inv = inv_d[a];
         T t0 = (b.lo[a] - r.o[a]) * inv, t1 = (b.hi[a] - r.o[a]) * inv;
@@ -84,9 +84,14 @@ public:
     static constexpr int MaxNewtonSteps = 12;
 
     DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) {
-        m_bounds.reserve(tree.domains.size());
-        for (size_t d = 0; d < tree.domains.size(); ++d)
-            m_bounds.emplace_back(tree.primitive_bounds(d));
+        // A domain of one piece: that piece's slab joins may_hit's test
+        m_slabs.resize(tree.domains.size());
+        for (size_t d = 0; d < tree.domains.size(); ++d) {
+            const Domain &dom = tree.domains[d];
+            if (dom.piece_count != 1) continue;
+            const Piece &pc = tree.pieces[tree.piece_index[dom.piece_begin]];
+            m_slabs[d] = { { pc.n0.x, pc.n0.y, pc.n0.z }, pc.h0, pc.h1 };
+        }
     }
 
     /// The lanes of a packet of single-precision rays that may reach a piece of
@@ -95,7 +100,7 @@ public:
     /// outwards and the test allows for single-precision rounding of t.
     template <typename FloatP, typename Ray3fP>
     dr::mask_t<FloatP> may_hit(const Ray3fP &ray, uint32_t index, dr::mask_t<FloatP> active) const {
-        const Boxf &b = m_bounds[index];
+        const Boxf &b = m_tree.bounds[index];
         FloatP tmin(0.f), tmax = ray.maxt;
         for (int a = 0; a < 3; ++a) {
             FloatP inv = 1.f / ray.d[a];
@@ -105,7 +110,23 @@ public:
             tmin = dr::select(near > tmin, near, tmin);
             tmax = dr::select(far < tmax, far, tmax);
         }
-        return active && tmin <= tmax + 1e-6f * (dr::abs(tmin) + dr::abs(tmax));
+        FloatP slack = 1e-6f * (dr::abs(tmin) + dr::abs(tmax));
+        active = active && tmin <= tmax + slack;
+        const Slab &sl = m_slabs[index];
+        if (sl.n[0] == 0.f && sl.n[1] == 0.f && sl.n[2] == 0.f) return active;
+        /* The slab h0 <= n0 . x <= h1 in single precision. Rays nearly parallel
+           to it pass; for the others t's relative error is below 1e-3 / 5 and
+           its absolute error below 1e-5 (|o| + |h|) / |n0 . d| / 5. */
+        FloatP ho = ray.o.x() * sl.n[0] + ray.o.y() * sl.n[1] + ray.o.z() * sl.n[2],
+               hd = ray.d.x() * sl.n[0] + ray.d.y() * sl.n[1] + ray.d.z() * sl.n[2];
+        FloatP len = dr::abs(ray.d.x()) + dr::abs(ray.d.y()) + dr::abs(ray.d.z());
+        dr::mask_t<FloatP> steep = dr::abs(hd) > 1e-3f * len;
+        FloatP inv = 1.f / hd, t0 = (sl.h0 - ho) * inv, t1 = (sl.h1 - ho) * inv;
+        FloatP near = dr::minimum(t0, t1), far = dr::maximum(t0, t1);
+        FloatP size = dr::abs(ray.o.x()) + dr::abs(ray.o.y()) + dr::abs(ray.o.z()) +
+                      std::abs(sl.h0) + std::abs(sl.h1);
+        FloatP err = 1e-3f * (dr::abs(near) + dr::abs(far)) + 1e-5f * size * dr::abs(inv) + slack;
+        return active && (!steep || (near - err <= tmax && far + err >= tmin));
     }
 
     /// The nearest root of o + t d = F(u, v) inside domain `index`, t in [0, maxt],
@@ -119,12 +140,15 @@ public:
         VECSURF_COUNT_LANES(domains, live);
         VECSURF_COUNT(groups);
         const Domain &dom = m_tree.domains[index];
+        // Cull on the domain's primitive bounds; seed in its box (with the margin)
+        Vec3T<T> inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
+        T ca = T(0.0), cb = ray.maxt;
+        clip_box(ray, inv_d, m_tree.primitive_bounds(index), ca, cb);
+        M active = live && ca <= cb;
+        if (lanes_none(active)) return best;
         T ta = T(0.0), tb = ray.maxt;
         Box box = dom.box.expanded(m_tree.margin);
-        Vec3T<T> inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
         clip_box(ray, inv_d, box, ta, tb);
-        M active = live && ta <= tb;
-        if (lanes_none(active)) return best;
 
         FrameT<T> f;
         bool have_frame = false;  // built for the first piece the ray reaches
@@ -134,7 +158,7 @@ public:
             // Cull by the piece's bounds; seed on the ray's stretch in the bounds
             // grown by the margin (a grazing ray's roots may lie just outside
             // the stretch through the tight bounds, where Newton is poorly posed)
-            T pa = ta, pb = select(best.t < tb, best.t, tb);
+            T pa = ca, pb = select(best.t < cb, best.t, cb);
             clip_box(ray, inv_d, Box(pc.aabb), pa, pb);
             M m = active && pa <= pb;
             if (lanes_any(m)) m = m && clip_slab(ray, pc, pa, pb);
@@ -223,7 +247,7 @@ private:
     };
 
     /// Two unit vectors perpendicular to d (Frisvad/Duff et al. basis)
-    template <typename T> static FrameT<T> frame(const Vec3T<T> &d) {
+    template <typename T> VECSURF_INLINE static FrameT<T> frame(const Vec3T<T> &d) {
         T inv_len = 1.0 / norm(d);
         Vec3T<T> n = d * inv_len;
         T sign = select(n.z < 0.0, T(-1.0), T(1.0));
@@ -234,7 +258,7 @@ private:
 
     /// The ray's interval inside the slab h0 - grow <= n0 . x <= h1 + grow of the piece.
     template <typename T>
-    static LaneMask<T> clip_slab(const RayT<T> &r, const Piece &pc, T &pa, T &pb, double grow = 0) {
+    VECSURF_INLINE static LaneMask<T> clip_slab(const RayT<T> &r, const Piece &pc, T &pa, T &pb, double grow = 0) {
         if (pc.n0.x == 0 && pc.n0.y == 0 && pc.n0.z == 0) return true;
         T ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0);
         double h0 = pc.h0 - grow, h1 = pc.h1 + grow;
@@ -252,7 +276,7 @@ private:
         T a0[2], au[2], av[2], auu[2], auv[2], avv[2];
         double gram_a, gram_b, gram_d, gram_det;  // [F_u F_v]^T [F_u F_v] at the centre
 
-        Model(const RayT<T> &r, const FrameT<T> &f, const Piece &pc) {
+        VECSURF_INLINE Model(const RayT<T> &r, const FrameT<T> &f, const Piece &pc) {
             gram_a = dot(pc.fu, pc.fu);
             gram_b = dot(pc.fu, pc.fv);
             gram_d = dot(pc.fv, pc.fv);
@@ -312,7 +336,7 @@ private:
                  select(ok, clamp(h.v_unwrapped + dv, pc.v0, pc.v1), h.v_unwrapped) };
     }
 
-    template <typename T> static T clamp(const T &x, double lo, double hi) {
+    template <typename T> VECSURF_INLINE static T clamp(const T &x, double lo, double hi) {
         return select(x < lo, T(lo), select(x > hi, T(hi), x));
     }
 
@@ -325,7 +349,7 @@ private:
 
     /// p in the box grown by `grow` (a number, or one per lane).
     template <typename T, typename G>
-    static LaneMask<T> contains(const Box &b, const Vec3T<T> &p, const G &grow) {
+    VECSURF_INLINE static LaneMask<T> contains(const Box &b, const Vec3T<T> &p, const G &grow) {
         return p.x >= b.lo.x - grow && p.x <= b.hi.x + grow && p.y >= b.lo.y - grow &&
                p.y <= b.hi.y + grow && p.z >= b.lo.z - grow && p.z <= b.hi.z + grow;
     }
@@ -462,9 +486,13 @@ private:
             walk(ray, (uint32_t) nd.first_child + c, child_box(box, c), best);
     }
 
+    struct Slab {
+        float n[3] = { 0.f, 0.f, 0.f }, h0 = 0.f, h1 = 0.f;
+    };
+
     const std::vector<Surface> &m_s;
     const Tree &m_tree;
-    std::vector<Boxf> m_bounds;  ///< primitive_bounds of each domain, for may_hit
+    std::vector<Slab> m_slabs;  ///< per domain, for may_hit (zero n: none)
 };
 
 } // namespace vecsurf

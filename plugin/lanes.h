@@ -13,23 +13,26 @@
 
 #include <cmath>
 
+/// Small helpers on lanes: inlined, or a packet goes through memory at each call.
+#define VECSURF_INLINE inline __attribute__((always_inline))
+
 namespace vecsurf {
 
 namespace dr = drjit;
 
 template <typename T> using LaneMask = dr::mask_t<T>;
 
-inline bool lanes_any(bool m) { return m; }
-inline bool lanes_all(bool m) { return m; }
-inline bool lanes_none(bool m) { return !m; }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> bool lanes_any(const M &m) { return dr::any(m); }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> bool lanes_all(const M &m) { return dr::all(m); }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> bool lanes_none(const M &m) { return dr::none(m); }
+VECSURF_INLINE bool lanes_any(bool m) { return m; }
+VECSURF_INLINE bool lanes_all(bool m) { return m; }
+VECSURF_INLINE bool lanes_none(bool m) { return !m; }
+template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> VECSURF_INLINE bool lanes_any(const M &m) { return dr::any(m); }
+template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> VECSURF_INLINE bool lanes_all(const M &m) { return dr::all(m); }
+template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> VECSURF_INLINE bool lanes_none(const M &m) { return dr::none(m); }
 
-inline double select(bool m, double a, double b) { return m ? a : b; }
-inline bool select(bool m, bool a, bool b) { return m ? a : b; }
+VECSURF_INLINE double select(bool m, double a, double b) { return m ? a : b; }
+VECSURF_INLINE bool select(bool m, bool a, bool b) { return m ? a : b; }
 template <typename M, typename T, std::enable_if_t<dr::is_array_v<M>, int> = 0>
-T select(const M &m, const T &a, const T &b) { return dr::select(m, a, b); }
+VECSURF_INLINE T select(const M &m, const T &a, const T &b) { return dr::select(m, a, b); }
 
 /// Lanes set in a mask (1 or 0 on a bool), for the counters.
 inline uint64_t lanes_count(bool m) { return m ? 1 : 0; }
@@ -61,12 +64,12 @@ template <typename Float_> struct DrMath {
     }
 };
 
-inline double lane_sqrt(double x) { return std::sqrt(x); }
-inline double lane_abs(double x) { return std::abs(x); }
-inline bool lane_isfinite(double x) { return std::isfinite(x); }
-template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0> T lane_sqrt(const T &x) { return dr::sqrt(x); }
-template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0> T lane_abs(const T &x) { return dr::abs(x); }
+VECSURF_INLINE double lane_sqrt(double x) { return std::sqrt(x); }
+VECSURF_INLINE double lane_abs(double x) { return std::abs(x); }
+VECSURF_INLINE bool lane_isfinite(double x) { return std::isfinite(x); }
+template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0> VECSURF_INLINE T lane_sqrt(const T &x) { return dr::sqrt(x); }
+template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0> VECSURF_INLINE T lane_abs(const T &x) { return dr::abs(x); }
 template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0>
-LaneMask<T> lane_isfinite(const T &x) { return dr::isfinite(x); }
+VECSURF_INLINE LaneMask<T> lane_isfinite(const T &x) { return dr::isfinite(x); }
 
 } // namespace vecsurf

@@ -24,25 +24,25 @@ namespace vecsurf {
 template <typename T> struct Vec3T {
     T x = T(0.0), y = T(0.0), z = T(0.0);
     Vec3T() = default;
-    Vec3T(const T &x, const T &y, const T &z) : x(x), y(y), z(z) { }
+    VECSURF_INLINE Vec3T(const T &x, const T &y, const T &z) : x(x), y(y), z(z) { }
     template <typename S, std::enable_if_t<!std::is_same_v<S, T>, int> = 0>
-    explicit Vec3T(const Vec3T<S> &a) : x(a.x), y(a.y), z(a.z) { }  // broadcast
+    VECSURF_INLINE explicit Vec3T(const Vec3T<S> &a) : x(a.x), y(a.y), z(a.z) { }  // broadcast
     T operator[](int i) const { return (&x)[i]; }
     T &operator[](int i) { return (&x)[i]; }
-    Vec3T operator+(const Vec3T &b) const { return { x + b.x, y + b.y, z + b.z }; }
-    Vec3T operator-(const Vec3T &b) const { return { x - b.x, y - b.y, z - b.z }; }
-    Vec3T operator*(const T &s) const { return { x * s, y * s, z * s }; }
+    VECSURF_INLINE Vec3T operator+(const Vec3T &b) const { return { x + b.x, y + b.y, z + b.z }; }
+    VECSURF_INLINE Vec3T operator-(const Vec3T &b) const { return { x - b.x, y - b.y, z - b.z }; }
+    VECSURF_INLINE Vec3T operator*(const T &s) const { return { x * s, y * s, z * s }; }
 };
 using Vec3 = Vec3T<double>;
-template <typename T> T dot(const Vec3T<T> &a, const Vec3T<T> &b) {
+template <typename T> VECSURF_INLINE T dot(const Vec3T<T> &a, const Vec3T<T> &b) {
     return a.x * b.x + a.y * b.y + a.z * b.z;
 }
 template <typename T, std::enable_if_t<!std::is_same_v<T, double>, int> = 0>
-T dot(const Vec3T<T> &a, const Vec3 &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+VECSURF_INLINE T dot(const Vec3T<T> &a, const Vec3 &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 template <typename T, std::enable_if_t<!std::is_same_v<T, double>, int> = 0>
-T dot(const Vec3 &a, const Vec3T<T> &b) { return dot(b, a); }
+VECSURF_INLINE T dot(const Vec3 &a, const Vec3T<T> &b) { return dot(b, a); }
 template <typename M, typename T>
-Vec3T<T> select(const M &m, const Vec3T<T> &a, const Vec3T<T> &b) {
+VECSURF_INLINE Vec3T<T> select(const M &m, const Vec3T<T> &a, const Vec3T<T> &b) {
     return { select(m, a.x, b.x), select(m, a.y, b.y), select(m, a.z, b.z) };
 }
 
@@ -54,7 +54,7 @@ struct Vec3f {
     explicit Vec3f(const Vec3 &v) : x((float) v.x), y((float) v.y), z((float) v.z) { }
     operator Vec3() const { return { x, y, z }; }
 };
-template <typename T> T dot(const Vec3T<T> &a, const Vec3f &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+template <typename T> VECSURF_INLINE T dot(const Vec3T<T> &a, const Vec3f &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 inline float round_down(double x) {
     float f = (float) x;
     return (double) f > x ? std::nextafter(f, -std::numeric_limits<float>::infinity()) : f;
@@ -63,10 +63,10 @@ inline float round_up(double x) {
     float f = (float) x;
     return (double) f < x ? std::nextafter(f, std::numeric_limits<float>::infinity()) : f;
 }
-template <typename T> Vec3T<T> cross(const Vec3T<T> &a, const Vec3T<T> &b) {
+template <typename T> VECSURF_INLINE Vec3T<T> cross(const Vec3T<T> &a, const Vec3T<T> &b) {
     return { a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x };
 }
-template <typename T> T norm(const Vec3T<T> &a) { return lane_sqrt(dot(a, a)); }
+template <typename T> VECSURF_INLINE T norm(const Vec3T<T> &a) { return lane_sqrt(dot(a, a)); }
 
 /// F_u x F_v counts as vanishing (a pole, an apex) below this fraction of
 /// |F_u| |F_v|; the normal is then taken this fraction of the ranges inside.

@@ -531,24 +531,21 @@ public:
             dr::store(out[0], dr::Infinity<FloatP>);
             dr::store(out[1], dr::zeros<FloatP>());
             dr::store(out[2], dr::zeros<FloatP>());
-            uint32_t lane[N], n = 0;
+            alignas(64) uint32_t lane[N + PacketWidth], n = 0;
             for (uint32_t i = 0; i < N; ++i)
                 if (in[7][i] != 0.f) lane[n++] = i;
+            using FloatW = dr::Packet<float, PacketWidth>;
+            using UInt32W = dr::Packet<uint32_t, PacketWidth>;
+            for (uint32_t i = n; i < N + PacketWidth; ++i) lane[i] = lane[0];  // not live
             for (uint32_t g = 0; g < n; g += PacketWidth) {
-                alignas(64) double gathered[8][PacketWidth];
-                for (uint32_t k = 0; k < PacketWidth; ++k) {
-                    // lanes past the end repeat the group's first ray, not live
-                    uint32_t i = lane[g + k < n ? g + k : g];
-                    for (int c = 0; c < 7; ++c) gathered[c][k] = (double) in[c][i];
-                    gathered[7][k] = g + k < n ? 1.0 : 0.0;
-                }
+                UInt32W index = dr::load<UInt32W>(lane + g);
                 vecsurf::RayT<D> r;
                 for (int a = 0; a < 3; ++a) {
-                    r.o[a] = dr::load<D>(gathered[a]);
-                    r.d[a] = dr::load<D>(gathered[3 + a]);
+                    r.o[a] = D(dr::gather<FloatW>(in[a], index));
+                    r.d[a] = D(dr::gather<FloatW>(in[3 + a], index));
                 }
-                r.maxt = dr::load<D>(gathered[6]);
-                dr::mask_t<D> live = dr::load<D>(gathered[7]) != 0.0;
+                r.maxt = D(dr::gather<FloatW>(in[6], index));
+                dr::mask_t<D> live = dr::arange<D>() < (double) (n - g);
                 vecsurf::HitT<D> h =
                     m_iteration->intersect_domain(r, (uint32_t) prim_index, any_hit, live);
                 alignas(64) double found[3][PacketWidth];
