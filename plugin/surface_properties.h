@@ -30,7 +30,7 @@ inline bool vecsurf_reserved(std::string_view name) {
         "filename", "flip_normals", "to_world",
         // vectorsurface's classification tree
         "gamma", "min_distance", "max_depth", "neighbors", "split", "max_normal_angle",
-        "max_samples", "accuracy_source", "compute_all",
+        "max_samples", "accuracy_source", "compute_all", "traversal_only",
         // vectormesh's tessellation
         "u_res", "v_res", "chord_error", "max_triangles"
     };

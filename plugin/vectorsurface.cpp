@@ -120,6 +120,12 @@ iteration solves o + t d = F(u, v).
      ``dn_du``, ``dn_dv`` from second derivatives) whatever the ray flags ask for.
      Normally only what they ask for is computed. (Default: |false|)
 
+ * - traversal_only
+   - |bool|
+   - For benchmarks: Embree traverses the domains as usual, but every domain
+     reports no hit, so the shape is invisible and a render times Embree's
+     traversal of the domains and Mitsuba's callbacks alone. (Default: |false|)
+
  * - to_world
    - |transform|
    - Object to world transformation: any affine map, non-uniform scales and shears
@@ -208,6 +214,7 @@ public:
 
         m_flip_normals = props.get<bool>("flip_normals", false);
         m_compute_all = props.get<bool>("compute_all", false);
+        m_traversal_only = props.get<bool>("traversal_only", false);
         m_figure = read_figure(props, "vectorsurface");
         read_tree_parameters(props);
         m_explicit_min_distance = props.has_property("min_distance");
@@ -506,7 +513,7 @@ public:
 
         if constexpr (dr::is_jit_v<FloatP>) {
             // A direct call (Embree never calls the JIT version): walk the tree
-            return intersect_tree_jit<FloatP>(ray, active);
+            return intersect_tree_jit<FloatP>(ray, active && !m_traversal_only);
         } else if constexpr (dr::is_array_v<FloatP>) {
             // An Embree packet: its live lanes, gathered PacketWidth at a time,
             // run the iteration side by side
@@ -516,7 +523,8 @@ public:
             ++vecsurf::counters.packets;
             vecsurf::counters.lanes += (uint64_t) dr::count(active);
 #endif
-            active = m_iteration->may_hit<FloatP>(ray, (uint32_t) prim_index, active);
+            active = m_traversal_only ? MaskP(false)
+                                      : m_iteration->may_hit<FloatP>(ray, (uint32_t) prim_index, active);
             if (dr::none(active))
                 return { active, dr::Infinity<FloatP>, dr::zeros<Point2fP>(),
                          UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
@@ -560,7 +568,7 @@ public:
             return { hit, t, Point2fP(dr::load<FloatP>(out[1]), dr::load<FloatP>(out[2])),
                      UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
         } else {
-            if (!active)
+            if (!active || m_traversal_only)
                 return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
             vecsurf::Hit h = m_iteration->intersect_domain(to_double(ray), (uint32_t) prim_index, any_hit);
             if (!h.valid())
@@ -1031,6 +1039,7 @@ private:
     bool m_is_patches = false;
     int m_deg_u = 0, m_deg_v = 0;
     bool m_compute_all = false;  ///< fill every field whatever the ray flags ask
+    bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)
 
     MI_TRAVERSE_CB(Base)
 };

@@ -66,3 +66,37 @@ def test_compute_all_fills_everything(variant):
     everything = interactions(variant, F.All | F.dNSdUV | F.dNGdUV)
     for name in ("p", "n", "uv", "dp_du", "dp_dv", "dn_du", "dn_dv"):
         assert np.allclose(forced[name], everything[name], atol=1e-6), name
+
+
+@pytest.mark.parametrize("variant", ["scalar_rgb", "llvm_ad_rgb"])
+def test_traversal_only_reports_no_hit(variant):
+    """`traversal_only` (the bench's floor): the same tree and Embree primitives,
+    every ray that hits the shape without it misses with it, through the scene
+    and (llvm: a walk of the whole tree) through a direct call of the shape."""
+    mi.set_variant(variant)
+    rng = np.random.default_rng(5)
+    n = 64 if variant.startswith("scalar") else 2000
+    o = np.tile([[0.0, 0.0, 6.0]], (n, 1))
+    # within 16 degrees of the axis: all aim at the sphere (19.5 degrees wide from there)
+    d = np.stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n), -np.ones(n)], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    counts = {}
+    for only in (False, True):
+        scene = mi.load_dict({"type": "scene",
+                              "s": dict(SPHERE, a=2.0, gamma=2.0**-7, traversal_only=only)})
+        shape = scene.shapes()[0]
+        if variant.startswith("scalar"):
+            hits, direct = 0, None  # a scalar direct call asks one primitive only
+            for k in range(n):
+                hits += bool(scene.ray_test(mi.Ray3f(mi.Point3f(o[k]), mi.Vector3f(d[k]))))
+        else:
+            ray = mi_rays(o.astype(np.float32), d.astype(np.float32))
+            hits = int(np.sum(np.array(scene.ray_intersect_preliminary(ray).is_valid())))
+            hits += int(np.sum(np.array(scene.ray_test(ray))))
+            direct = int(np.sum(np.array(shape.ray_intersect_preliminary(ray).is_valid())))
+            dr.sync_thread()
+        counts[only] = (hits, direct)
+        assert shape.primitive_count() > 1
+    scalar = variant.startswith("scalar")
+    assert counts[False] == ((1 if scalar else 2) * n, None if scalar else n)
+    assert counts[True] == (0, None if scalar else 0)

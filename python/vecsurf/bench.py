@@ -255,16 +255,25 @@ def run(args) -> int:
     res, spp, rep = args.res, args.spp, args.repeats
     rows = []
 
-    def pair(name_a, shape_a, name_b, shape_b):
-        sa, sb = scene_with(shape_a, res, spp), scene_with(shape_b, res, spp)
-        (ta, tb), _, _ = time_renders([sa, sb], rep)
+    def pair(name_a, shape_a, name_b, shape_b, floor=False):
+        """Render time of a against b. With `floor`, also a with traversal_only
+        (Embree's traversal of the domains and the callbacks, no iteration):
+        the least a's render can cost with one Embree primitive per domain."""
+        shapes = [shape_a, shape_b] + ([dict(shape_a, traversal_only=True)] if floor else [])
+        times, _, _ = time_renders([scene_with(s, res, spp) for s in shapes], rep)
+        ta, tb = times[:2]
         rows.append((f"{name_a} / {name_b}", ta, tb, ta / tb))
-        print(f"{name_a:28s} {ta:7.3f} s   {name_b:28s} {tb:7.3f} s   ratio {ta / tb:5.2f}")
+        line = f"{name_a:28s} {ta:7.3f} s   {name_b:28s} {tb:7.3f} s   ratio {ta / tb:5.2f}"
+        if floor:
+            floors.append((f"{name_a} / {name_b}", times[2], times[2] / tb))
+            line += f"   (traversal alone {times[2]:.3f} s, ratio {times[2] / tb:.2f})"
+        print(line)
 
+    floors = []
     print(f"vecsurf bench: {mi.variant()}, path depth 3, {res}x{res}, {spp} spp, "
           f"median of {rep}; {machine()}")
-    pair("vectorsurface sphere", SPHERE, "built-in sphere", {"type": "sphere"})
-    pair("vectorsurface torus", TORUS, "mesh torus 4096 tris", torus_mesh(64, 32))
+    pair("vectorsurface sphere", SPHERE, "built-in sphere", {"type": "sphere"}, floor=True)
+    pair("vectorsurface torus", TORUS, "mesh torus 4096 tris", torus_mesh(64, 32), floor=True)
 
     # The teapot, scaled into the same frame as the torus
     fit = {"to_world": mi.ScalarTransform4f().translate([0, 0, -0.6]) @
@@ -307,6 +316,11 @@ def run(args) -> int:
             f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
             for name, ta, tb, r in rows:
                 f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
+            f.write("\nThe same renders with `traversal_only` (Embree traverses the domains, "
+                    "every callback reports no hit: the floor of one Embree primitive per "
+                    "domain):\n\n| comparison | traversal alone (s) | ratio |\n|---|---|---|\n")
+            for name, tf, r in floors:
+                f.write(f"| {name} | {tf:.3f} | {r:.2f} |\n")
             f.write(f"\n{teapot_line[0].upper() + teapot_line[1:]}.\n")
             f.write(f"\nTorus tree at the default gamma: build {statistics.median(builds):.3f} s, "
                     f"{st['domains']:.0f} domains, {mem} bytes; a 262 144-triangle mesh: "
