@@ -13,6 +13,9 @@
     piece's normal cone crosses it at most once; other rays get up to three
     roots, looking for a nearer one after each. The nearest root inside the
     domain and the ray's [0, maxt] is kept.
+
+    All of it is written once over a lane type (lanes.h): one ray in double,
+    or the rays of an Embree packet four at a time, each branch a mask.
 */
 
 #pragma once
