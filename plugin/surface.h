@@ -147,11 +147,13 @@ struct Surface {
     }
 
     /// Object-space F, F_u, F_v (registers supplied by the caller).
-    void eval_object(double u, double v, ScalarJet *regs, ScalarJet out[3]) const {
+    template <typename T, typename M>
+    void eval_object(const T &u, const T &v, Jet<T, 1, M> *regs, Jet<T, 1, M> out[3]) const {
         if (is_patch)
             evaluate_bezier<1>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
         else
-            evaluate<1, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs, out);
+            evaluate<1, M>(program, wrap(u, wrap_u, u_min, u_max), wrap(v, wrap_v, v_min, v_max),
+                           regs, out);
     }
 
     /// World-space F, F_u, F_v at (u, v): one point, or a packet of lanes.
@@ -161,11 +163,7 @@ struct Surface {
         if (regs.size() < program.size())
             regs.resize(program.size());
         J out[3];
-        if (is_patch)
-            evaluate_bezier<1>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
-        else
-            evaluate<1, typename LaneMathOf<T>::type>(program, wrap(u, wrap_u, u_min, u_max),
-                                                      wrap(v, wrap_v, v_min, v_max), regs.data(), out);
+        eval_object(u, v, regs.data(), out);
         return to_world_point(out);
     }
 
