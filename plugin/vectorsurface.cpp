@@ -934,16 +934,6 @@ private:
     //! @}
     // =============================================================
 
-    template <typename Ray3fP> static vecsurf::RayD to_double(const Ray3fP &ray, size_t i) {
-        vecsurf::RayD r;
-        for (int a = 0; a < 3; ++a) {
-            r.o[a] = (double) ray.o[a].entry(i);
-            r.d[a] = (double) ray.d[a].entry(i);
-        }
-        r.maxt = (double) ray.maxt.entry(i);
-        return r;
-    }
-
     static vecsurf::RayD to_double(const ScalarRay3f &ray) {
         vecsurf::RayD r;
         for (int a = 0; a < 3; ++a) {
