@@ -68,9 +68,10 @@ template <typename M, typename T> VECSURF_INLINE HitT<T> select(const M &m, cons
     return r;
 }
 
-/// Ray against box: narrows [tmin, tmax]; empty if tmin > tmax afterwards.
-template <typename T>
-VECSURF_INLINE void clip_box(const RayT<T> &r, const Vec3T<T> &inv_d, const Box &b, T &tmin, T &tmax) {
+/// Ray against box (a Box, or a Boxf for rays in single precision): narrows
+/// [tmin, tmax]; empty if tmin > tmax afterwards.
+template <typename T, typename B>
+VECSURF_INLINE void clip_box(const RayT<T> &r, const Vec3T<T> &inv_d, const B &b, T &tmin, T &tmax) {
     for (int a = 0; a < 3; ++a) {
         T inv = inv_d[a];
         T t0 = (b.lo[a] - r.o[a]) * inv, t1 = (b.hi[a] - r.o[a]) * inv;
@@ -93,7 +94,7 @@ public:
             const Domain &dom = tree.domains[d];
             if (dom.piece_count != 1) continue;
             const Piece &pc = tree.pieces[tree.piece_index[dom.piece_begin]];
-            m_slabs[d] = { { pc.n0.x, pc.n0.y, pc.n0.z }, pc.h0, pc.h1 };
+            m_slabs[d] = { pc.n0, pc.h0, pc.h1 };
         }
     }
 
@@ -103,30 +104,24 @@ public:
     /// outwards and the test allows for single-precision rounding of t.
     template <typename FloatP, typename Ray3fP>
     dr::mask_t<FloatP> may_hit(const Ray3fP &ray, uint32_t index, dr::mask_t<FloatP> active) const {
-        const Boxf &b = m_tree.bounds[index];
-        FloatP tmin(0.f), tmax = ray.maxt;
-        for (int a = 0; a < 3; ++a) {
-            FloatP inv = 1.f / ray.d[a];
-            FloatP t0 = (b.lo[a] - ray.o[a]) * inv, t1 = (b.hi[a] - ray.o[a]) * inv;
-            dr::mask_t<FloatP> flip = inv < 0.f;
-            FloatP near = dr::select(flip, t1, t0), far = dr::select(flip, t0, t1);
-            tmin = dr::select(near > tmin, near, tmin);
-            tmax = dr::select(far < tmax, far, tmax);
-        }
+        RayT<FloatP> r{ { ray.o.x(), ray.o.y(), ray.o.z() }, { ray.d.x(), ray.d.y(), ray.d.z() },
+                        ray.maxt };
+        FloatP tmin(0.f), tmax = r.maxt;
+        clip_box(r, Vec3T<FloatP>(1.f / r.d.x, 1.f / r.d.y, 1.f / r.d.z), m_tree.bounds[index],
+                 tmin, tmax);
         FloatP slack = 1e-6f * (dr::abs(tmin) + dr::abs(tmax));
         active = active && tmin <= tmax + slack;
         const Slab &sl = m_slabs[index];
-        if (sl.n[0] == 0.f && sl.n[1] == 0.f && sl.n[2] == 0.f) return active;
+        if (sl.n.x == 0.f && sl.n.y == 0.f && sl.n.z == 0.f) return active;
         /* The slab h0 <= n0 . x <= h1 in single precision. Rays nearly parallel
            to it pass; for the others t's relative error is below 1e-3 / 5 and
            its absolute error below 1e-5 (|o| + |h|) / |n0 . d| / 5. */
-        FloatP ho = ray.o.x() * sl.n[0] + ray.o.y() * sl.n[1] + ray.o.z() * sl.n[2],
-               hd = ray.d.x() * sl.n[0] + ray.d.y() * sl.n[1] + ray.d.z() * sl.n[2];
-        FloatP len = dr::abs(ray.d.x()) + dr::abs(ray.d.y()) + dr::abs(ray.d.z());
+        FloatP ho = dot(r.o, sl.n), hd = dot(r.d, sl.n);
+        FloatP len = dr::abs(r.d.x) + dr::abs(r.d.y) + dr::abs(r.d.z);
         dr::mask_t<FloatP> steep = dr::abs(hd) > 1e-3f * len;
         FloatP inv = 1.f / hd, t0 = (sl.h0 - ho) * inv, t1 = (sl.h1 - ho) * inv;
         FloatP near = dr::minimum(t0, t1), far = dr::maximum(t0, t1);
-        FloatP size = dr::abs(ray.o.x()) + dr::abs(ray.o.y()) + dr::abs(ray.o.z()) +
+        FloatP size = dr::abs(r.o.x) + dr::abs(r.o.y) + dr::abs(r.o.z) +
                       std::abs(sl.h0) + std::abs(sl.h1);
         FloatP err = 1e-3f * (dr::abs(near) + dr::abs(far)) + 1e-5f * size * dr::abs(inv) + slack;
         return active && (!steep || (near - err <= tmax && far + err >= tmin));
@@ -490,7 +485,8 @@ private:
     }
 
     struct Slab {
-        float n[3] = { 0.f, 0.f, 0.f }, h0 = 0.f, h1 = 0.f;
+        Vec3f n;  ///< zero: no slab
+        float h0 = 0.f, h1 = 0.f;
     };
 
     const std::vector<Surface> &m_s;
