@@ -126,12 +126,8 @@ struct Surface {
         return x;
     }
 
-    double wrap_u_value(double u) const {
-        return wrap_u && (u < u_min || u >= u_max) ? wrap(u, u_min, u_max) : u;
-    }
-    double wrap_v_value(double v) const {
-        return wrap_v && (v < v_min || v >= v_max) ? wrap(v, v_min, v_max) : v;
-    }
+    double wrap_u_value(double u) const { return wrap(u, wrap_u, u_min, u_max); }
+    double wrap_v_value(double v) const { return wrap(v, wrap_v, v_min, v_max); }
 
     /// The same on lanes (a parameter that wraps, into its range).
     static double wrap(double x, bool wraps, double lo, double hi) {
