@@ -9,6 +9,7 @@
 
 #include "area_sampling.h"
 #include "domain_iteration.h"
+#include "tree_builder.h"
 #include "surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)

@@ -1,0 +1,218 @@
+/*
+    pieces.h -- what the per-domain iteration starts from. Inside a leaf the
+    samples fall into connected pieces of surface (grid-connected, across
+    wrapped parameters); each keeps its parameter rectangle, a quadratic
+    Taylor model at its centre (the seeds), and conservative bounds (a box
+    and a slab around its mean normal) that reject rays before iterating.
+*/
+
+#pragma once
+
+#include "extremum_octree.h"
+
+namespace vecsurf {
+
+class PieceMaker {
+public:
+    PieceMaker(const std::vector<Surface> &surfaces, const SampleGrid &grid,
+               const ExtremumOctree &octree, const TreeParameters &params, Tree &tree)
+        : m_s(surfaces), m_g(grid), m_o(octree), m_p(params), m_tree(tree) { }
+
+    void make_pieces() {
+        auto &D = m_tree.domains;
+        // For every sample: its domain and its position in that domain's list
+        std::vector<uint32_t> local((size_t) m_g.samples());
+        std::vector<uint32_t> leaf_of((size_t) m_g.samples());
+        parallel_for((uint32_t) D.size(), m_p.threads, [&](uint32_t db, uint32_t de) {
+            for (uint32_t d = db; d < de; ++d)
+                for (size_t s = m_o.sample_ranges()[d].first; s < m_o.sample_ranges()[d].second; ++s) {
+                    leaf_of[m_o.sample_order()[s]] = d;
+                    local[m_o.sample_order()[s]] = (uint32_t) (s - m_o.sample_ranges()[d].first);
+                }
+        });
+        std::vector<std::vector<Piece>> per_domain(D.size());
+        parallel_for((uint32_t) D.size(), m_p.threads, [&](uint32_t db, uint32_t de) {
+            std::vector<uint32_t> parent;
+            for (uint32_t d = db; d < de; ++d) {
+                auto [b, e] = m_o.sample_ranges()[d];
+                const uint32_t *idx = m_o.sample_order().data() + b;
+                size_t n = e - b;
+                parent.resize(n);
+                std::iota(parent.begin(), parent.end(), 0u);
+                auto find = [&](uint32_t x) {
+                    while (parent[x] != x) x = parent[x] = parent[parent[x]];
+                    return x;
+                };
+                const int dk[4] = { 1, 0, 1, 1 }, dl[4] = { 0, 1, 1, -1 };
+                for (uint32_t s = 0; s < n; ++s) {
+                    SampleGrid::Where w = m_g.locate(idx[s]);
+                    for (int q = 0; q < 4; ++q) {
+                        uint32_t j;
+                        if (!m_g.neighbour(w.g, w.k, w.l, dk[q], dl[q], j) || leaf_of[j] != d)
+                            continue;
+                        parent[find(s)] = find(local[j]);
+                    }
+                }
+                std::vector<std::vector<uint32_t>> comps;
+                std::vector<int32_t> comp_of(n, -1);
+                for (uint32_t s = 0; s < n; ++s) {
+                    uint32_t r = find(s);
+                    if (comp_of[r] < 0) {
+                        comp_of[r] = (int32_t) comps.size();
+                        comps.emplace_back();
+                    }
+                    comps[comp_of[r]].push_back(idx[s]);
+                }
+                for (auto &comp : comps)
+                    per_domain[d].push_back(make_piece(comp));
+            }
+        });
+        for (size_t d = 0; d < D.size(); ++d) {
+            D[d].piece_begin = (uint32_t) m_tree.piece_index.size();
+            D[d].piece_count = (uint32_t) per_domain[d].size();
+            for (auto &p : per_domain[d]) {
+                m_tree.piece_index.push_back((uint32_t) m_tree.pieces.size());
+                m_tree.pieces.push_back(p);
+            }
+        }
+    }
+
+    /// Smallest interval (in grid steps) covering indices on a ring of size n.
+    static void ring_extent(const std::vector<uint32_t> &vals, uint32_t n, bool wraps,
+                            int64_t &lo, int64_t &hi) {
+        lo = *std::min_element(vals.begin(), vals.end());
+        hi = *std::max_element(vals.begin(), vals.end());
+        if (!wraps || lo == hi) return;
+        // Leave out the largest gap between occupied indices around the ring
+        std::vector<uint8_t> used(n, 0);
+        for (uint32_t x : vals) used[x] = 1;
+        int64_t best_gap = lo + (int64_t) n - hi, prev = lo, best_lo = lo, best_hi = hi;
+        for (int64_t x = lo + 1; x <= hi; ++x) {
+            if (!used[x]) continue;
+            if (x - prev > best_gap) {
+                best_gap = x - prev;
+                best_lo = x;
+                best_hi = prev + n;
+            }
+            prev = x;
+        }
+        lo = best_lo;
+        hi = best_hi;
+    }
+
+    /// A piece from connected samples (all of one surface: grids of different
+    /// surfaces are not joined).
+    Piece make_piece(const std::vector<uint32_t> &samples) const {
+        std::vector<uint32_t> ks, ls;
+        ks.reserve(samples.size());
+        ls.reserve(samples.size());
+        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300), nsum;
+        const uint32_t g = m_g.locate(samples[0]).g;
+        const Surface &S = m_s[g];
+        const SampleGrid::Grid &gr = m_g.grid(g);
+        for (uint32_t i : samples) {
+            ks.push_back((uint32_t) ((i - gr.offset) / gr.nv));
+            ls.push_back((uint32_t) ((i - gr.offset) % gr.nv));
+            Vec3 p = m_g.sample_pos(i);
+            for (int a = 0; a < 3; ++a) {
+                lo[a] = std::min(lo[a], p[a]);
+                hi[a] = std::max(hi[a], p[a]);
+                nsum[a] += m_g.normal(i)[a];
+            }
+        }
+        int64_t k0, k1, l0, l1;
+        ring_extent(ks, gr.nu, S.wrap_u, k0, k1);
+        ring_extent(ls, gr.nv, S.wrap_v, l0, l1);
+
+        Piece pc;
+        pc.surface = g;
+        // One grid step around the samples: the surface between them and the next
+        pc.u0 = S.u_min + gr.du * (k0 - 1);
+        pc.u1 = S.u_min + gr.du * (k1 + 1);
+        pc.v0 = S.v_min + gr.dv * (l0 - 1);
+        pc.v1 = S.v_min + gr.dv * (l1 + 1);
+        if (!S.wrap_u) { pc.u0 = std::max(pc.u0, S.u_min); pc.u1 = std::min(pc.u1, S.u_max); }
+        if (!S.wrap_v) { pc.v0 = std::max(pc.v0, S.v_min); pc.v1 = std::min(pc.v1, S.v_max); }
+        pc.cu = 0.5 * (pc.u0 + pc.u1);
+        pc.cv = 0.5 * (pc.v0 + pc.v1);
+
+        SurfacePoint c = S.eval(pc.cu, pc.cv);
+        pc.pc = c.p;
+        pc.fu = c.fu;
+        pc.fv = c.fv;
+        // Second derivatives by central differences of the exact first ones
+        // (a model for seeding only: the iteration itself uses the formula)
+        double hu = 0.25 * (pc.u1 - pc.u0), hv = 0.25 * (pc.v1 - pc.v0);
+        SurfacePoint a = S.eval(pc.cu + hu, pc.cv), b = S.eval(pc.cu - hu, pc.cv);
+        SurfacePoint e = S.eval(pc.cu, pc.cv + hv), f = S.eval(pc.cu, pc.cv - hv);
+        pc.fuu = Vec3f((a.fu - b.fu) * (0.5 / hu));
+        pc.fvv = Vec3f((e.fv - f.fv) * (0.5 / hv));
+        pc.fuv = Vec3f(((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5);
+
+        double len = norm(nsum);
+        pc.n0 = Vec3f(len > 0 ? nsum * (1.0 / len) : Vec3());
+        Vec3 n0 = pc.n0;  // the stored (rounded) direction: the slab must hold for it
+        // The cone of normals around n0; a ray steeper than it crosses the
+        // piece at most once (the piece is a graph over the plane of n0)
+        double cos_min = 1.0;
+        pc.singular = false;
+        for (uint32_t i : samples) {
+            const float *nn = m_g.normal(i);
+            if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) {
+                pc.singular = true;
+                continue;
+            }
+            cos_min = std::min(cos_min, nn[0] * n0.x + nn[1] * n0.y + nn[2] * n0.z);
+        }
+
+        /* Bounds of the surface over the piece's whole rectangle, which reaches
+           one grid step beyond its samples: the grid samples in it (some held
+           by other leaves), padded by how far a grid cell may bulge out of its
+           corners' box. A cell's sides are at most the margin long (the step
+           (8)) and the normal turns by at most m_o.normal_step() across it, so the
+           bulge is below margin * normal_step / 4: pad by twice that. Next to
+           a singular sample, where the turn is not measured, pad by the margin. */
+        Vec3 blo(1e300, 1e300, 1e300), bhi(-1e300, -1e300, -1e300);
+        double h0 = 1e300, h1 = -1e300;
+        bool near_singular = pc.singular;
+        for (int64_t k = k0 - 1; k <= k1 + 1; ++k)
+            for (int64_t l = l0 - 1; l <= l1 + 1; ++l) {
+                int64_t kk = S.wrap_u ? ((k % gr.nu) + gr.nu) % gr.nu
+                                      : std::min<int64_t>(std::max<int64_t>(k, 0), gr.nu - 1);
+                int64_t ll = S.wrap_v ? ((l % gr.nv) + gr.nv) % gr.nv
+                                      : std::min<int64_t>(std::max<int64_t>(l, 0), gr.nv - 1);
+                uint32_t i = (uint32_t) (gr.offset + (uint64_t) kk * gr.nv + (uint64_t) ll);
+                const float *nn = m_g.normal(i);
+                near_singular |= nn[0] == 0 && nn[1] == 0 && nn[2] == 0;
+                Vec3 p = m_g.sample_pos(i) + m_g.origin();
+                for (int a = 0; a < 3; ++a) {
+                    blo[a] = std::min(blo[a], p[a]);
+                    bhi[a] = std::max(bhi[a], p[a]);
+                }
+                double h = dot(n0, p);
+                h0 = std::min(h0, h);
+                h1 = std::max(h1, h);
+            }
+        double m = m_tree.margin;
+        double pad = near_singular ? m : std::min(m, m * (0.5 * m_o.normal_step() + 1e-3)) +
+                                             1e-7 * m_tree.scale;
+        pc.aabb = Boxf(Box{ blo, bhi }.expanded(pad));
+        pc.h0 = round_down(h0 - pad);
+        pc.h1 = round_up(h1 + pad);
+        // Between samples the normal turns by at most about one grid step more
+        double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_o.normal_step();
+        pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? round_up(std::sin(widest)) : 1.f;
+        double half = 0.5 * norm(hi - lo);
+        pc.kappa = half > 0 ? round_up((widest + m_o.normal_step()) / half) : 0.f;
+        return pc;
+    }
+
+private:
+    const std::vector<Surface> &m_s;
+    const SampleGrid &m_g;
+    const ExtremumOctree &m_o;
+    const TreeParameters &m_p;
+    Tree &m_tree;
+};
+
+} // namespace vecsurf
