@@ -1,6 +1,6 @@
 /*
-    domain_iteration.h -- the ray/surface intersection inside one domain, and
-    a walk of the whole classification tree (for direct calls from Python).
+    domain_iteration.h -- the ray/surface intersection inside one domain
+    (tree_traversal.h brings the ray to the domains).
 
     Inside a domain the surface is one or a few pieces, each with a parameter
     rectangle and a linearization at its centre. For a ray o + t d the
@@ -14,8 +14,10 @@
     roots, looking for a nearer one after each. The nearest root inside the
     domain and the ray's [0, maxt] is kept.
 
-    All of it is written once over a lane type (lanes.h): one ray in double,
-    or the rays of an Embree packet four at a time, each branch a mask.
+    All of it is written once over a lane type (lanes.h): one ray on one
+    piece in double, or four (ray, piece) pairs side by side, each branch a
+    mask. The pieces of a group may differ (PieceT holds each lane's); their
+    surface is the same.
 */
 
 #pragma once
@@ -30,12 +32,12 @@ namespace vecsurf {
 #if defined(VECSURF_COUNTERS)
 struct Counters {
     uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fails = 0, packets = 0,
-             lanes = 0, beyond = 0, outside = 0;
+             lanes = 0, beyond = 0, outside = 0, nodes = 0;  ///< packets: calls, lanes: rays
     uint64_t groups = 0, piece_groups = 0, newton_groups = 0, eval_groups = 0;  ///< side-by-side runs
 };
 inline Counters counters;
-#define VECSURF_COUNT(x) (++counters.x)
-#define VECSURF_COUNT_LANES(x, mask) (counters.x += lanes_count(mask))
+#define VECSURF_COUNT(x) (++vecsurf::counters.x)
+#define VECSURF_COUNT_LANES(x, mask) (vecsurf::counters.x += vecsurf::lanes_count(mask))
 #else
 #define VECSURF_COUNT(x) ((void) 0)
 #define VECSURF_COUNT_LANES(x, mask) ((void) 0)
@@ -52,6 +54,8 @@ template <typename T> struct HitT {
     T t = T(std::numeric_limits<double>::infinity());
     T u = T(0.0), v = T(0.0);
     T u_unwrapped = T(0.0), v_unwrapped = T(0.0);  ///< as the iteration left them
+    LaneMask<T> single = false;  ///< the ray crosses the piece at most once
+    LaneMask<T> settled = false; ///< no root: that crossing is known to lie outside [0, maxt]
     uint32_t domain = 0;
     LaneMask<T> valid() const { return t < std::numeric_limits<double>::infinity(); }
 };
@@ -64,6 +68,8 @@ template <typename M, typename T> VECSURF_INLINE HitT<T> select(const M &m, cons
     r.v = select(m, a.v, b.v);
     r.u_unwrapped = select(m, a.u_unwrapped, b.u_unwrapped);
     r.v_unwrapped = select(m, a.v_unwrapped, b.v_unwrapped);
+    r.single = select(m, a.single, b.single);
+    r.settled = select(m, a.settled, b.settled);
     r.domain = a.domain;
     return r;
 }
@@ -83,184 +89,196 @@ VECSURF_INLINE void clip_box(const RayT<T> &r, const Vec3T<T> &inv_d, const B &b
     }
 }
 
+/// A box per lane.
+template <typename T> struct BoxT {
+    Vec3T<T> lo, hi;
+    BoxT() = default;
+    explicit BoxT(const Box &b) : lo(Vec3T<T>(b.lo)), hi(Vec3T<T>(b.hi)) { }
+    BoxT expanded(double m) const {
+        return { lo - Vec3T<T>(T(m), T(m), T(m)), hi + Vec3T<T>(T(m), T(m), T(m)) };
+    }
+    BoxT(const Vec3T<T> &lo, const Vec3T<T> &hi) : lo(lo), hi(hi) { }
+};
+
+/// One value per lane, read from scalars: f(k) for lane k.
+template <typename T, typename F> VECSURF_INLINE T lanes_from(const F &f) {
+    if constexpr (std::is_same_v<T, double>) {
+        return f(0);
+    } else {
+        alignas(64) double tmp[dr::size_v<T>];
+        for (size_t k = 0; k < dr::size_v<T>; ++k) tmp[k] = f(k);
+        return dr::load_aligned<T>(tmp);
+    }
+}
+template <typename T, typename F> VECSURF_INLINE Vec3T<T> lanes_from3(const F &f) {
+    return { lanes_from<T>([&](size_t k) { return (double) f(k).x; }),
+             lanes_from<T>([&](size_t k) { return (double) f(k).y; }),
+             lanes_from<T>([&](size_t k) { return (double) f(k).z; }) };
+}
+
+/// What the iteration reads of a piece (classification_tree.h), one per lane.
+template <typename T> struct PieceT {
+    uint32_t surface;            ///< the same in every lane
+    T u0, u1, v0, v1, cu, cv;
+    Vec3T<T> pc, fu, fv, fuu, fuv, fvv, n0;
+    T sin_spread, kappa, h0, h1;
+    LaneMask<T> singular;
+    BoxT<T> aabb;
+
+    /// Lane k holds *p[k] (all of one surface).
+    explicit PieceT(const Piece *const *p) {
+        surface = p[0]->surface;
+        auto f = [&](double Piece::*m) { return lanes_from<T>([&](size_t k) { return p[k]->*m; }); };
+        auto g = [&](float Piece::*m) { return lanes_from<T>([&](size_t k) { return (double) (p[k]->*m); }); };
+        u0 = f(&Piece::u0); u1 = f(&Piece::u1); v0 = f(&Piece::v0); v1 = f(&Piece::v1);
+        cu = f(&Piece::cu); cv = f(&Piece::cv);
+        pc = lanes_from3<T>([&](size_t k) { return p[k]->pc; });
+        fu = lanes_from3<T>([&](size_t k) { return p[k]->fu; });
+        fv = lanes_from3<T>([&](size_t k) { return p[k]->fv; });
+        fuu = lanes_from3<T>([&](size_t k) { return p[k]->fuu; });
+        fuv = lanes_from3<T>([&](size_t k) { return p[k]->fuv; });
+        fvv = lanes_from3<T>([&](size_t k) { return p[k]->fvv; });
+        n0 = lanes_from3<T>([&](size_t k) { return p[k]->n0; });
+        sin_spread = g(&Piece::sin_spread); kappa = g(&Piece::kappa);
+        h0 = g(&Piece::h0); h1 = g(&Piece::h1);
+        singular = lanes_from<T>([&](size_t k) { return p[k]->singular ? 1.0 : 0.0; }) != 0.0;
+        aabb.lo = lanes_from3<T>([&](size_t k) { return Box(p[k]->aabb).lo; });
+        aabb.hi = lanes_from3<T>([&](size_t k) { return Box(p[k]->aabb).hi; });
+    }
+};
+
 class DomainIteration {
 public:
     static constexpr int MaxNewtonSteps = 12;
 
-    DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) {
-        // A domain of one piece: that piece's slab joins may_hit's test
-        m_slabs.resize(tree.domains.size());
-        for (size_t d = 0; d < tree.domains.size(); ++d) {
-            const Domain &dom = tree.domains[d];
-            if (dom.piece_count != 1) continue;
-            const Piece &pc = tree.pieces[tree.piece_index[dom.piece_begin]];
-            m_slabs[d] = { pc.n0, pc.h0, pc.h1 };
+    DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) { }
+
+    /// A ray with what every piece it meets reads: 1 / d and the two planes
+    /// through it (built once per ray, when it first reaches a piece).
+    template <typename T> struct PreparedRay {
+        RayT<T> ray;
+        Vec3T<T> inv_d;
+        Vec3T<T> e1, e2;   ///< unit vectors perpendicular to d
+        T len_d;           ///< |d|
+        T inv_dd;          ///< 1 / |d|^2
+        T separation;      ///< two roots closer than this along the ray are one
+
+        PreparedRay(const RayT<T> &r, double scale) : ray(r) {
+            inv_d = Vec3T<T>(1.0 / r.d.x, 1.0 / r.d.y, 1.0 / r.d.z);
+            len_d = norm(r.d);
+            // Frisvad / Duff et al.'s basis around d
+            T inv_len = 1.0 / len_d;
+            inv_dd = inv_len * inv_len;
+            Vec3T<T> n = r.d * inv_len;
+            T sign = select(n.z < 0.0, T(-1.0), T(1.0));
+            T a = -1.0 / (sign + n.z), b = n.x * n.y * a;
+            e1 = Vec3T<T>(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x);
+            e2 = Vec3T<T>(b, sign + n.y * n.y * a, -n.y);
+            separation = 1e-7 * scale * inv_len;
         }
+    };
+
+    template <typename T> PreparedRay<T> prepare(const RayT<T> &ray) const {
+        return PreparedRay<T>(ray, m_tree.scale);
     }
 
-    /// The lanes of a packet of single-precision rays that may reach a piece of
-    /// domain `index`: all of them at once against its primitive bounds, before
-    /// any lane is taken to double. Conservative: the bounds are rounded
-    /// outwards and the test allows for single-precision rounding of t.
-    template <typename FloatP, typename Ray3fP>
-    dr::mask_t<FloatP> may_hit(const Ray3fP &ray, uint32_t index, dr::mask_t<FloatP> active) const {
-        RayT<FloatP> r{ { ray.o.x(), ray.o.y(), ray.o.z() }, { ray.d.x(), ray.d.y(), ray.d.z() },
-                        ray.maxt };
-        FloatP tmin(0.f), tmax = r.maxt;
-        clip_box(r, Vec3T<FloatP>(1.f / r.d.x, 1.f / r.d.y, 1.f / r.d.z), m_tree.bounds[index],
-                 tmin, tmax);
-        FloatP slack = 1e-6f * (dr::abs(tmin) + dr::abs(tmax));
-        active = active && tmin <= tmax + slack;
-        const Slab &sl = m_slabs[index];
-        if (sl.n.x == 0.f && sl.n.y == 0.f && sl.n.z == 0.f) return active;
-        /* The slab h0 <= n0 . x <= h1 in single precision. Rays nearly parallel
-           to it pass; for the others t's relative error is below 1e-3 / 5 and
-           its absolute error below 1e-5 (|o| + |h|) / |n0 . d| / 5. */
-        FloatP ho = dot(r.o, sl.n), hd = dot(r.d, sl.n);
-        FloatP len = dr::abs(r.d.x) + dr::abs(r.d.y) + dr::abs(r.d.z);
-        dr::mask_t<FloatP> steep = dr::abs(hd) > 1e-3f * len;
-        FloatP inv = 1.f / hd, t0 = (sl.h0 - ho) * inv, t1 = (sl.h1 - ho) * inv;
-        FloatP near = dr::minimum(t0, t1), far = dr::maximum(t0, t1);
-        FloatP size = dr::abs(r.o.x) + dr::abs(r.o.y) + dr::abs(r.o.z) +
-                      std::abs(sl.h0) + std::abs(sl.h1);
-        FloatP err = 1e-3f * (dr::abs(near) + dr::abs(far)) + 1e-5f * size * dr::abs(inv) + slack;
-        return active && (!steep || (near - err <= tmax && far + err >= tmin));
-    }
-
-    /// The nearest root of o + t d = F(u, v) inside domain `index`, t in [0, maxt],
-    /// for one ray (T = double) or for the lanes of a packet set in `live`.
+    /// The per-domain iteration on one piece of the domain's L_surf: the
+    /// nearest root of o + t d = F(u, v) on piece `pc`, inside `box` (the
+    /// domain's box grown by the margin), t in [0, maxt]; for one ray
+    /// (T = double) or for the lanes set in `live`. A domain's nearest root is
+    /// the nearest over its pieces (the walk visits each; tree_traversal.h).
     /// With `any_hit` (shadow rays) the first root found is returned.
     template <typename T>
-    HitT<T> intersect_domain(const RayT<T> &ray, uint32_t index, bool any_hit = false,
-                             LaneMask<T> live = true) const {
+    HitT<T> intersect_piece(const PreparedRay<T> &pr, const PieceT<T> &pc, const BoxT<T> &box,
+                            bool any_hit = false, LaneMask<T> live = true) const {
         using M = LaneMask<T>;
-        HitT<T> best;
+        const RayT<T> &ray = pr.ray;
+        HitT<T> h;
         VECSURF_COUNT_LANES(domains, live);
         VECSURF_COUNT(groups);
-        const Domain &dom = m_tree.domains[index];
-        // Cull on the domain's primitive bounds; seed in its box (with the margin)
-        Vec3T<T> inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
-        T ca = T(0.0), cb = ray.maxt;
-        clip_box(ray, inv_d, m_tree.primitive_bounds(index), ca, cb);
-        M active = live && ca <= cb;
-        if (lanes_none(active)) return best;
+        // Cull by the piece's bounds met with the box; seed on the ray's
+        // stretch in the same grown by the margin (a grazing ray's roots may
+        // lie just outside the stretch through the tight bounds, where Newton
+        // is poorly posed)
         T ta = T(0.0), tb = ray.maxt;
-        Box box = dom.box.expanded(m_tree.margin);
-        clip_box(ray, inv_d, box, ta, tb);
+        clip_box(ray, pr.inv_d, box, ta, tb);
+        T pa = ta, pb = tb;
+        clip_box(ray, pr.inv_d, pc.aabb, pa, pb);
+        M m = live && pa <= pb;
+        if (lanes_any(m)) m = m && clip_slab(ray, pc, pa, pb);
+        if (lanes_none(m)) return h;
+        pa = ta;
+        pb = tb;
+        clip_box(ray, pr.inv_d, pc.aabb.expanded(m_tree.margin), pa, pb);
+        clip_slab(ray, pc, pa, pb, m_tree.margin);
+        VECSURF_COUNT_LANES(pieces, m);
+        VECSURF_COUNT(piece_groups);
 
-        FrameT<T> f;
-        bool have_frame = false;  // built for the first piece the ray reaches
-        T len_d = norm(ray.d), separation = 1e-7 * m_tree.scale / len_d;
-        for (uint32_t q = 0; q < dom.piece_count && lanes_any(active); ++q) {
-            const Piece &pc = m_tree.pieces[m_tree.piece_index[dom.piece_begin + q]];
-            // Cull by the piece's bounds; seed on the ray's stretch in the bounds
-            // grown by the margin (a grazing ray's roots may lie just outside
-            // the stretch through the tight bounds, where Newton is poorly posed)
-            T pa = ca, pb = select(best.t < cb, best.t, cb);
-            clip_box(ray, inv_d, Box(pc.aabb), pa, pb);
-            M m = active && pa <= pb;
-            if (lanes_any(m)) m = m && clip_slab(ray, pc, pa, pb);
-            if (lanes_none(m)) continue;
-            pa = ta;
-            pb = select(best.t < tb, best.t, tb);
-            clip_box(ray, inv_d, Box(pc.aabb).expanded(m_tree.margin), pa, pb);
-            clip_slab(ray, pc, pa, pb, m_tree.margin);
-            VECSURF_COUNT_LANES(pieces, m);
-            VECSURF_COUNT(piece_groups);
-
-            if (!have_frame) {
-                f = frame(ray.d);
-                have_frame = true;
-            }
-            Model<T> model(ray, f, pc);
-            HitT<T> h;
-            /* A ray steeper than the piece's normal cone crosses it at most once
-               (the piece is a graph over the plane of n0): a root found outside
-               the ray's range or the domain settles the piece. Only rays within
-               the cone of tangency need more seeds. */
-            M single = lane_abs(dot(ray.d, pc.n0)) > (double) pc.sin_spread * len_d;
-            T patience = select(single, T(2.0), T(4.0));
-            Outcome<T> st = newton(ray, f, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, m,
-                                   patience, single);
-            for (const T *tseed : { &pa, &pb }) {
-                M retry = m && !st.hit && (!st.elsewhere || !single);
-                if (lanes_none(retry)) break;
-                Outcome<T> again = newton(ray, f, pc, model.seed(ray, pc, *tseed), box, h, retry,
-                                          patience, single);
-                st.hit = select(retry, again.hit, st.hit);
-                st.elsewhere = select(retry, again.elsewhere, st.elsewhere);
-            }
-            if (pc.singular) {
-                // A grazing ray that none of the seeds on it reached, on a piece
-                // around a singular point (where the model is poor and Newton's
-                // basins are small): seeds spread over the piece
-                for (int k = 0; k < 9; ++k) {
-                    M retry = m && !st.hit && !single;
-                    if (lanes_none(retry)) break;
-                    double su = (0.5 + k % 3) / 3.0, sv = (0.5 + k / 3) / 3.0;
-                    std::pair<T, T> uv0{ T(pc.u0 + su * (pc.u1 - pc.u0)),
-                                         T(pc.v0 + sv * (pc.v1 - pc.v0)) };
-                    Outcome<T> again = newton(ray, f, pc, uv0, box, h, retry, patience);
-                    st.hit = select(retry, again.hit, st.hit);
-                }
-            }
-            M second = m && st.hit && !single && h.t > pa + separation;
-            if (!any_hit && lanes_any(second)) {
-                // The ray is within the piece's normal cone of tangency, so it may
-                // cross the piece again before the root found: look from the entry
-                // and from halfway to that root. Seeds are projected through the
-                // tangent plane at the root found: the model would send a seed
-                // between two close roots to either of them.
-                T t1 = h.t;
-                SurfacePointT<T> at = m_s[pc.surface].eval(h.u_unwrapped, h.v_unwrapped);
-                for (T ts : { pa, 0.5 * (pa + t1) }) {
-                    if (lanes_none(second)) break;
-                    HitT<T> h2;
-                    M found = newton(ray, f, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
-                                     second, patience).hit;
-                    M take = second && found && h2.t < t1 - separation;
-                    h = select(take, h2, h);
-                    second = second && !take;
-                }
-            }
-            M better = m && st.hit && h.t < best.t;
-            best = select(better, h, best);
-            if (any_hit) active = active && !better;
+        Model<T> model(pr, pc);
+        /* A ray steeper than the piece's normal cone crosses it at most once
+           (the piece is a graph over the plane of n0): a root found outside
+           the ray's range or the domain settles the piece. Only rays within
+           the cone of tangency need more seeds. */
+        M single = lane_abs(dot(ray.d, pc.n0)) > pc.sin_spread * pr.len_d;
+        h.single = single;
+        T patience = select(single, T(2.0), T(4.0));
+        Outcome<T> st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, m,
+                               patience, single);
+        for (const T *tseed : { &pa, &pb }) {
+            M retry = m && !st.hit && (!st.elsewhere || !single);
+            if (lanes_none(retry)) break;
+            Outcome<T> again = newton(pr, pc, model.seed(ray, pc, *tseed), box, h, retry,
+                                      patience, single);
+            st.hit = select(retry, again.hit, st.hit);
+            st.elsewhere = select(retry, again.elsewhere, st.elsewhere);
+            st.settled = select(retry, again.settled, st.settled);
         }
-        best.domain = index;
-        return best;
-    }
-
-    /// The nearest hit over all domains: a descent of the tree, pruned by the
-    /// nearest hit so far.
-    Hit intersect_tree(const RayD &ray) const {
-        Hit best;
-        walk(ray, 0, m_tree.root, best);
-        return best;
+        h.settled = st.settled && !st.hit;
+        if (lanes_any(pc.singular)) {
+            // A grazing ray that none of the seeds on it reached, on a piece
+            // around a singular point (where the model is poor and Newton's
+            // basins are small): seeds spread over the piece
+            for (int k = 0; k < 9; ++k) {
+                M retry = m && pc.singular && !st.hit && !single;
+                if (lanes_none(retry)) break;
+                double su = (0.5 + k % 3) / 3.0, sv = (0.5 + k / 3) / 3.0;
+                std::pair<T, T> uv0{ pc.u0 + su * (pc.u1 - pc.u0), pc.v0 + sv * (pc.v1 - pc.v0) };
+                Outcome<T> again = newton(pr, pc, uv0, box, h, retry, patience);
+                st.hit = select(retry, again.hit, st.hit);
+            }
+        }
+        M second = m && st.hit && !single && h.t > pa + pr.separation;
+        if (!any_hit && lanes_any(second)) {
+            // The ray is within the piece's normal cone of tangency, so it may
+            // cross the piece again before the root found: look from the entry
+            // and from halfway to that root. Seeds are projected through the
+            // tangent plane at the root found: the model would send a seed
+            // between two close roots to either of them.
+            T t1 = h.t;
+            SurfacePointT<T> at = m_s[pc.surface].eval(h.u_unwrapped, h.v_unwrapped);
+            for (T ts : { pa, 0.5 * (pa + t1) }) {
+                if (lanes_none(second)) break;
+                HitT<T> h2;
+                M found = newton(pr, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
+                                 second, patience).hit;
+                M take = second && found && h2.t < t1 - pr.separation;
+                h = select(take, h2, h);
+                second = second && !take;
+            }
+        }
+        return h;
     }
 
 private:
-    template <typename T> struct FrameT {
-        Vec3T<T> e1, e2;
-    };
-
-    /// Two unit vectors perpendicular to d (Frisvad/Duff et al. basis)
-    template <typename T> VECSURF_INLINE static FrameT<T> frame(const Vec3T<T> &d) {
-        T inv_len = 1.0 / norm(d);
-        Vec3T<T> n = d * inv_len;
-        T sign = select(n.z < 0.0, T(-1.0), T(1.0));
-        T a = -1.0 / (sign + n.z), b = n.x * n.y * a;
-        return { Vec3T<T>(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x),
-                 Vec3T<T>(b, sign + n.y * n.y * a, -n.y) };
-    }
-
-    /// The ray's interval inside the slab h0 - grow <= n0 . x <= h1 + grow of the piece.
+    /// The ray's interval inside the slab h0 - grow <= n0 . x <= h1 + grow of
+    /// the piece (a piece without a mean normal has n0 = 0 and h0 < 0 < h1:
+    /// every ray is inside).
     template <typename T>
-    VECSURF_INLINE static LaneMask<T> clip_slab(const RayT<T> &r, const Piece &pc, T &pa, T &pb, double grow = 0) {
-        if (pc.n0.x == 0 && pc.n0.y == 0 && pc.n0.z == 0) return true;
-        T ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0);
-        double h0 = pc.h0 - grow, h1 = pc.h1 + grow;
-        T t0 = (h0 - ho) / hd, t1 = (h1 - ho) / hd;
+    VECSURF_INLINE static LaneMask<T> clip_slab(const RayT<T> &r, const PieceT<T> &pc, T &pa, T &pb,
+                                                double grow = 0) {
+        T ho = dot(r.o, pc.n0), hd = dot(r.d, pc.n0), inv_hd = 1.0 / hd;
+        T h0 = pc.h0 - grow, h1 = pc.h1 + grow;
+        T t0 = (h0 - ho) * inv_hd, t1 = (h1 - ho) * inv_hd;
         LaneMask<T> parallel = hd == 0.0, flip = t0 > t1;
         T near = select(flip, t1, t0), far = select(flip, t0, t1);
         pa = select(!parallel && near > pa, near, pa);
@@ -272,15 +290,15 @@ private:
     /// found on it (cheap: no formula involved), then polished on the formula.
     template <typename T> struct Model {
         T a0[2], au[2], av[2], auu[2], auv[2], avv[2];
-        double gram_a, gram_b, gram_d, gram_det;  // [F_u F_v]^T [F_u F_v] at the centre
+        T gram_a, gram_b, gram_d, gram_det;  // [F_u F_v]^T [F_u F_v] at the centre
 
-        VECSURF_INLINE Model(const RayT<T> &r, const FrameT<T> &f, const Piece &pc) {
+        VECSURF_INLINE Model(const PreparedRay<T> &r, const PieceT<T> &pc) {
             gram_a = dot(pc.fu, pc.fu);
             gram_b = dot(pc.fu, pc.fv);
             gram_d = dot(pc.fv, pc.fv);
             gram_det = gram_a * gram_d - gram_b * gram_b;
-            Vec3T<T> w = Vec3T<T>(pc.pc) - r.o;
-            const Vec3T<T> *e[2] = { &f.e1, &f.e2 };
+            Vec3T<T> w = pc.pc - r.ray.o;
+            const Vec3T<T> *e[2] = { &r.e1, &r.e2 };
             for (int k = 0; k < 2; ++k) {
                 a0[k] = dot(*e[k], w);
                 au[k] = dot(*e[k], pc.fu);
@@ -293,14 +311,13 @@ private:
 
         /// Map the ray point at t to (u, v) through the linearization, then
         /// take three Newton steps on the model.
-        std::pair<T, T> seed(const RayT<T> &r, const Piece &pc, const T &t) const {
-            Vec3T<T> q = r.o + r.d * t - Vec3T<T>(pc.pc);
-            T x = dot(q, pc.fu), y = dot(q, pc.fv), du = T(0.0), dv = T(0.0);
-            if (std::abs(gram_det) > 0) {
-                du = (gram_d * x - gram_b * y) / gram_det;
-                dv = (gram_a * y - gram_b * x) / gram_det;
-            }
-            double hu = pc.u1 - pc.u0, hv = pc.v1 - pc.v0;
+        std::pair<T, T> seed(const RayT<T> &r, const PieceT<T> &pc, const T &t) const {
+            Vec3T<T> q = r.o + r.d * t - pc.pc;
+            T x = dot(q, pc.fu), y = dot(q, pc.fv);
+            LaneMask<T> invertible = lane_abs(gram_det) > 0.0;
+            T du = select(invertible, (gram_d * x - gram_b * y) / gram_det, T(0.0)),
+              dv = select(invertible, (gram_a * y - gram_b * x) / gram_det, T(0.0));
+            T hu = pc.u1 - pc.u0, hv = pc.v1 - pc.v0;
             LaneMask<T> going = true;
             for (int it = 0; it < 3; ++it) {
                 T g[2], ju[2], jv[2];
@@ -313,8 +330,9 @@ private:
                 T det = ju[0] * jv[1] - jv[0] * ju[1];
                 going = going && lane_abs(det) > 0.0;
                 if (lanes_none(going)) break;
-                du = select(going, clamp(du - (jv[1] * g[0] - jv[0] * g[1]) / det, -hu, hu), du);
-                dv = select(going, clamp(dv - (-ju[1] * g[0] + ju[0] * g[1]) / det, -hv, hv), dv);
+                T inv_det = 1.0 / det;
+                du = select(going, clamp(du - (jv[1] * g[0] - jv[0] * g[1]) * inv_det, T(-hu), hu), du);
+                dv = select(going, clamp(dv - (ju[0] * g[1] - ju[1] * g[0]) * inv_det, T(-hv), hv), dv);
             }
             return { clamp(pc.cu + du, pc.u0, pc.u1), clamp(pc.cv + dv, pc.v0, pc.v1) };
         }
@@ -323,7 +341,7 @@ private:
     /// (u, v) of the point nearest to P on the tangent plane at a root.
     template <typename T>
     static std::pair<T, T> project(const SurfacePointT<T> &at, const HitT<T> &h,
-                                   const Vec3T<T> &P, const Piece &pc) {
+                                   const Vec3T<T> &P, const PieceT<T> &pc) {
         T a = dot(at.fu, at.fu), b = dot(at.fu, at.fv), d = dot(at.fv, at.fv);
         T det = a * d - b * b;
         LaneMask<T> ok = lane_abs(det) > 0.0;
@@ -334,8 +352,8 @@ private:
                  select(ok, clamp(h.v_unwrapped + dv, pc.v0, pc.v1), h.v_unwrapped) };
     }
 
-    template <typename T> VECSURF_INLINE static T clamp(const T &x, double lo, double hi) {
-        return select(x < lo, T(lo), select(x > hi, T(hi), x));
+    template <typename T> VECSURF_INLINE static T clamp(const T &x, const T &lo, const T &hi) {
+        return select(x < lo, lo, select(x > hi, hi, x));
     }
 
     /// The outcome of one Newton run, per lane: a root in the domain and in
@@ -343,11 +361,12 @@ private:
     /// from this seed).
     template <typename T> struct Outcome {
         LaneMask<T> hit, elsewhere;
+        LaneMask<T> settled;  ///< `unique` lanes whose root lies outside [0, maxt]
     };
 
     /// p in the box grown by `grow` (a number, or one per lane).
     template <typename T, typename G>
-    VECSURF_INLINE static LaneMask<T> contains(const Box &b, const Vec3T<T> &p, const G &grow) {
+    VECSURF_INLINE static LaneMask<T> contains(const BoxT<T> &b, const Vec3T<T> &p, const G &grow) {
         return p.x >= b.lo.x - grow && p.x <= b.hi.x + grow && p.y >= b.lo.y - grow &&
                p.y <= b.hi.y + grow && p.z >= b.lo.z - grow && p.z <= b.hi.z + grow;
     }
@@ -357,25 +376,26 @@ private:
     /// residual. `unique`: the ray crosses the piece at most once, so a root
     /// predicted to lie outside [0, maxt] or the domain settles the run early.
     template <typename T>
-    Outcome<T> newton(const RayT<T> &r, const FrameT<T> &f, const Piece &pc, std::pair<T, T> uv0,
-                      const Box &box, HitT<T> &out, LaneMask<T> live, const T &patience,
+    Outcome<T> newton(const PreparedRay<T> &pr, const PieceT<T> &pc, std::pair<T, T> uv0,
+                      const BoxT<T> &box, HitT<T> &out, LaneMask<T> live, const T &patience,
                       LaneMask<T> unique = false) const {
+        const RayT<T> &r = pr.ray;
         using M = LaneMask<T>;
         VECSURF_COUNT_LANES(newton, live);
         VECSURF_COUNT(newton_groups);
         const Surface &S = m_s[pc.surface];
         auto [u, v] = uv0;
         // The iteration may leave the piece's rectangle by half its size
-        double su = 0.5 * (pc.u1 - pc.u0), sv = 0.5 * (pc.v1 - pc.v0);
-        double ulo = pc.u0 - su, uhi = pc.u1 + su, vlo = pc.v0 - sv, vhi = pc.v1 + sv;
-        if (!S.wrap_u) { ulo = std::max(ulo, S.u_min); uhi = std::min(uhi, S.u_max); }
-        if (!S.wrap_v) { vlo = std::max(vlo, S.v_min); vhi = std::min(vhi, S.v_max); }
+        T su = 0.5 * (pc.u1 - pc.u0), sv = 0.5 * (pc.v1 - pc.v0);
+        T ulo = pc.u0 - su, uhi = pc.u1 + su, vlo = pc.v0 - sv, vhi = pc.v1 + sv;
+        if (!S.wrap_u) { ulo = clamp(ulo, T(S.u_min), T(S.u_max)); uhi = clamp(uhi, T(S.u_min), T(S.u_max)); }
+        if (!S.wrap_v) { vlo = clamp(vlo, T(S.v_min), T(S.v_max)); vhi = clamp(vhi, T(S.v_min), T(S.v_max)); }
 
         const double quadratic = 1e-5 * m_tree.scale;
         SurfacePointT<T> sp;
         T ue = u, ve = v;  // where sp was evaluated
         T g = T(0.0), g_best = T(std::numeric_limits<double>::infinity()), worse = T(0.0);
-        M done = !live, converged = false, elsewhere = false, diverged = false;
+        M done = !live, converged = false, elsewhere = false, diverged = false, settled = false;
         for (int it = 0; it < MaxNewtonSteps && !lanes_all(done); ++it) {
             VECSURF_COUNT_LANES(evals, !done);
             VECSURF_COUNT(eval_groups);
@@ -387,7 +407,7 @@ private:
             ue = select(act, u, ue);
             ve = select(act, v, ve);
             Vec3T<T> w = e.p - r.o;
-            T g1 = dot(f.e1, w), g2 = dot(f.e2, w), gn = lane_sqrt(g1 * g1 + g2 * g2);
+            T g1 = dot(pr.e1, w), g2 = dot(pr.e2, w), gn = lane_sqrt(g1 * g1 + g2 * g2);
             g = select(act, gn, g);
             // A miss: the residual stops falling (Newton converges monotonically
             // near a root; away from one it wanders)
@@ -395,13 +415,14 @@ private:
             g_best = select(act && better, gn, g_best);
             worse = select(act && !better, worse + 1.0, select(act, T(0.0), worse));
             done = done || (act && !better && worse >= patience);
-            T j11 = dot(f.e1, e.fu), j12 = dot(f.e1, e.fv), j21 = dot(f.e2, e.fu),
-              j22 = dot(f.e2, e.fv);
+            T j11 = dot(pr.e1, e.fu), j12 = dot(pr.e1, e.fv), j21 = dot(pr.e2, e.fu),
+              j22 = dot(pr.e2, e.fv);
             T det = j11 * j22 - j12 * j21;
             done = done || !(lane_abs(det) > 0.0);
             act = !done;
             if (lanes_none(act)) break;
-            T du = -(j22 * g1 - j12 * g2) / det, dv = -(-j21 * g1 + j11 * g2) / det;
+            T inv_det = 1.0 / det;
+            T du = (j12 * g2 - j22 * g1) * inv_det, dv = (j21 * g1 - j11 * g2) * inv_det;
             T step = lane_abs(du) * norm(e.fu) + lane_abs(dv) * norm(e.fv);
             T nu = clamp(u + du, ulo, uhi), nv = clamp(v + dv, vlo, vhi);
             M free = nu == u + du && nv == v + dv;
@@ -423,11 +444,12 @@ private:
                    a factor 16 for safety). A root that is surely behind the
                    origin (a ray spawned from the surface), beyond maxt, or
                    outside the domain needs no more steps. */
-                T err = 16.0 * (double) pc.kappa * step * step + 1e-7 * m_tree.scale;
+                T err = 16.0 * pc.kappa * step * step + 1e-7 * m_tree.scale;
                 Vec3T<T> p1 = e.p + e.fu * du + e.fv * dv;
-                T dd = dot(r.d, r.d), t1 = dot(p1 - r.o, r.d) / dd, tol = err / lane_sqrt(dd);
-                M away = predict && err < 0.5 * step &&
-                         (t1 < -tol || t1 > r.maxt + tol || !contains(box, p1, err));
+                T t1 = dot(p1 - r.o, r.d) * pr.inv_dd, tol = err / pr.len_d;
+                M sure = predict && err < 0.5 * step, off_ray = t1 < -tol || t1 > r.maxt + tol;
+                M away = sure && (off_ray || !contains(box, p1, err));
+                settled = settled || (sure && off_ray);
                 VECSURF_COUNT_LANES(beyond, away);
                 elsewhere = elsewhere || away;
                 done = done || away;
@@ -447,12 +469,13 @@ private:
         M failed = ok && !converged && !(g <= 1e-7 * m_tree.scale);
         VECSURF_COUNT_LANES(fails, failed);
         ok = ok && !failed;
-        T t = dot(sp.p - r.o, r.d) / dot(r.d, r.d);
+        T t = dot(sp.p - r.o, r.d) * pr.inv_dd;
         M in_range = t >= 0.0 && t <= r.maxt;
         VECSURF_COUNT_LANES(beyond, ok && !in_range);
         M in_box = contains(box, sp.p, 0.0);
         VECSURF_COUNT_LANES(outside, ok && in_range && !in_box);
         elsewhere = elsewhere || (ok && !(in_range && in_box));
+        settled = settled || (ok && unique && !in_range);
         ok = ok && in_range && in_box;
         VECSURF_COUNT_LANES(hits, ok);
         if (lanes_any(ok)) {
@@ -462,36 +485,11 @@ private:
             out.u = select(ok, Surface::wrap(ue, S.wrap_u, S.u_min, S.u_max), out.u);
             out.v = select(ok, Surface::wrap(ve, S.wrap_v, S.v_min, S.v_max), out.v);
         }
-        return { ok, elsewhere && live };
+        return { ok, elsewhere && live, settled && live };
     }
-
-    void walk(const RayD &ray, uint32_t node, const Box &box, Hit &best) const {
-        const Node &nd = m_tree.nodes[node];
-        double ta = 0, tb = std::min(ray.maxt, best.t);
-        Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
-        clip_box(ray, inv_d, box.expanded(m_tree.margin), ta, tb);
-        if (!(ta <= tb)) return;
-        if (nd.first_child < 0) {
-            for (uint32_t q = 0; nd.domain >= 0 && q < nd.domain_count; ++q) {
-                RayD r = ray;
-                r.maxt = std::min(ray.maxt, best.t);
-                Hit h = intersect_domain(r, (uint32_t) nd.domain + q);
-                if (h.t < best.t) best = h;
-            }
-            return;
-        }
-        for (int c = 0; c < 8; ++c)
-            walk(ray, (uint32_t) nd.first_child + c, child_box(box, c), best);
-    }
-
-    struct Slab {
-        Vec3f n;  ///< zero: no slab
-        float h0 = 0.f, h1 = 0.f;
-    };
 
     const std::vector<Surface> &m_s;
     const Tree &m_tree;
-    std::vector<Slab> m_slabs;  ///< per domain, for may_hit (zero n: none)
 };
 
 } // namespace vecsurf

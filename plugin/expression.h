@@ -485,162 +485,194 @@ void evaluate(const Program &program, const T &u, const T &v,
               Jet<T, Order, M> *regs, Jet<T, Order, M> out[3], Pass pass = Pass::All) {
     using J = Jet<T, Order, M>;
     const T zero(0.0), one(1.0), two(2.0);
-    for (size_t i = 0; i < program.code.size(); ++i) {
-        if (pass != Pass::All && (program.uses_v[i] != 0) != (pass == Pass::WithV))
-            continue;
-        const Instr &in = program.code[i];
-        const J &a = regs[in.a], &b = regs[in.b];
-        J &r = regs[i];
-        switch (in.op) {
-            case Op::Const: r = J::constant(T(in.c)); break;
-            case Op::U:
-                r = J::constant(u); r.du = one; break;
-            case Op::V:
-                r = J::constant(v); r.dv = one; break;
-            case Op::Add:
-                r.v = a.v + b.v; r.du = a.du + b.du; r.dv = a.dv + b.dv;
-                if constexpr (Order == 2) { r.uu = a.uu + b.uu; r.uv = a.uv + b.uv; r.vv = a.vv + b.vv; }
-                break;
-            case Op::Sub:
-                r.v = a.v - b.v; r.du = a.du - b.du; r.dv = a.dv - b.dv;
-                if constexpr (Order == 2) { r.uu = a.uu - b.uu; r.uv = a.uv - b.uv; r.vv = a.vv - b.vv; }
-                break;
-            case Op::Neg:
-                r.v = -a.v; r.du = -a.du; r.dv = -a.dv;
-                if constexpr (Order == 2) { r.uu = -a.uu; r.uv = -a.uv; r.vv = -a.vv; }
-                break;
-            case Op::Mul: {
+    /* Threaded dispatch: each instruction jumps to the next one's handler
+       itself, so that the branch predictor learns the program's sequence of
+       operations (a shared switch mispredicts on most instructions). */
+    static void *const handler[] = {
+        &&op_Const, &&op_U, &&op_V, &&op_Add, &&op_Sub, &&op_Mul, &&op_Div, &&op_Neg,
+        &&op_PowInt, &&op_Pow, &&op_Sin, &&op_Cos, &&op_Tan, &&op_Asin, &&op_Acos, &&op_Atan,
+        &&op_Atan2, &&op_Sinh, &&op_Cosh, &&op_Tanh, &&op_Exp, &&op_Log, &&op_Sqrt, &&op_Abs,
+        &&op_Min, &&op_Max
+    };
+    static_assert(sizeof(handler) / sizeof(handler[0]) == (size_t) Op::Max + 1);
+    const size_t n = program.code.size();
+    const Instr *code = program.code.data();
+    size_t i = (size_t) -1;
+    const Instr *in_ptr = nullptr;
+    J *rp = nullptr;
+    const J *ap = nullptr, *bp = nullptr;
+#define VECSURF_NEXT                                                                  \
+    do {                                                                              \
+        do {                                                                          \
+            if (++i == n) goto done;                                                  \
+        } while (pass != Pass::All && (program.uses_v[i] != 0) != (pass == Pass::WithV)); \
+        in_ptr = code + i;                                                            \
+        ap = regs + in_ptr->a;                                                        \
+        bp = regs + in_ptr->b;                                                        \
+        rp = regs + i;                                                                \
+        goto *handler[(size_t) in_ptr->op];                                           \
+    } while (0)
+// The operands of the instruction being run (named for the handlers below)
+#define IN (*in_ptr)
+#define A (*ap)
+#define B (*bp)
+#define R (*rp)
+    VECSURF_NEXT;
+    {
+            op_Const: R = J::constant(T(IN.c)); VECSURF_NEXT;
+            op_U:
+                R = J::constant(u); R.du = one; VECSURF_NEXT;
+            op_V:
+                R = J::constant(v); R.dv = one; VECSURF_NEXT;
+            op_Add:
+                R.v = A.v + B.v; R.du = A.du + B.du; R.dv = A.dv + B.dv;
+                if constexpr (Order == 2) { R.uu = A.uu + B.uu; R.uv = A.uv + B.uv; R.vv = A.vv + B.vv; }
+                VECSURF_NEXT;
+            op_Sub:
+                R.v = A.v - B.v; R.du = A.du - B.du; R.dv = A.dv - B.dv;
+                if constexpr (Order == 2) { R.uu = A.uu - B.uu; R.uv = A.uv - B.uv; R.vv = A.vv - B.vv; }
+                VECSURF_NEXT;
+            op_Neg:
+                R.v = -A.v; R.du = -A.du; R.dv = -A.dv;
+                if constexpr (Order == 2) { R.uu = -A.uu; R.uv = -A.uv; R.vv = -A.vv; }
+                VECSURF_NEXT;
+            op_Mul: {
                 J t;
-                t.v = a.v * b.v;
-                t.du = a.du * b.v + a.v * b.du;
-                t.dv = a.dv * b.v + a.v * b.dv;
+                t.v = A.v * B.v;
+                t.du = A.du * B.v + A.v * B.du;
+                t.dv = A.dv * B.v + A.v * B.dv;
                 if constexpr (Order == 2) {
-                    t.uu = a.uu * b.v + two * a.du * b.du + a.v * b.uu;
-                    t.uv = a.uv * b.v + a.du * b.dv + a.dv * b.du + a.v * b.uv;
-                    t.vv = a.vv * b.v + two * a.dv * b.dv + a.v * b.vv;
+                    t.uu = A.uu * B.v + two * A.du * B.du + A.v * B.uu;
+                    t.uv = A.uv * B.v + A.du * B.dv + A.dv * B.du + A.v * B.uv;
+                    t.vv = A.vv * B.v + two * A.dv * B.dv + A.v * B.vv;
                 }
-                r = t;
-                break;
+                R = t;
+                VECSURF_NEXT;
             }
-            case Op::Div: {
-                T ib = one / b.v;
-                T q = a.v * ib;
-                r = J::chain2(a, b, q, ib, -q * ib, zero, -ib * ib, two * q * ib * ib);
-                break;
+            op_Div: {
+                T ib = one / B.v;
+                T q = A.v * ib;
+                R = J::chain2(A, B, q, ib, -q * ib, zero, -ib * ib, two * q * ib * ib);
+                VECSURF_NEXT;
             }
-            case Op::PowInt: {
-                int k = in.k;
-                T f = pow_int(a.v, k);
-                T f1 = k == 0 ? zero : T((double) k) * pow_int(a.v, k - 1);
+            op_PowInt: {
+                int k = IN.k;
+                T f = pow_int(A.v, k);
+                T f1 = k == 0 ? zero : T((double) k) * pow_int(A.v, k - 1);
                 T f2 = (k == 0 || k == 1) ? zero
-                                          : T((double) k * (k - 1)) * pow_int(a.v, k - 2);
-                r = J::chain(a, f, f1, f2);
-                break;
+                                          : T((double) k * (k - 1)) * pow_int(A.v, k - 2);
+                R = J::chain(A, f, f1, f2);
+                VECSURF_NEXT;
             }
-            case Op::Pow: {
-                // a^b = exp(b log a), defined for a > 0
-                T la = M::log(a.v), f = M::exp(b.v * la);
-                T ia = one / a.v;
-                T fa = b.v * f * ia, fb = f * la;
-                T faa = b.v * (b.v - one) * f * ia * ia;
-                T fab = f * ia * (one + b.v * la);
+            op_Pow: {
+                // A^B = exp(B log A), defined for A > 0
+                T la = M::log(A.v), f = M::exp(B.v * la);
+                T ia = one / A.v;
+                T fa = B.v * f * ia, fb = f * la;
+                T faa = B.v * (B.v - one) * f * ia * ia;
+                T fab = f * ia * (one + B.v * la);
                 T fbb = f * la * la;
-                r = J::chain2(a, b, f, fa, fb, faa, fab, fbb);
-                break;
+                R = J::chain2(A, B, f, fa, fb, faa, fab, fbb);
+                VECSURF_NEXT;
             }
-            case Op::Sin:
-            case Op::Cos: {
-                if (in.by_partner) break;  // written by its partner already
+            op_Sin:
+            op_Cos: {
+                if (IN.by_partner) VECSURF_NEXT;  // written by its partner already
                 T s, c;
-                M::sincos(a.v, s, c);
-                J js = J::chain(a, s, c, -s), jc = J::chain(a, c, -s, -c);
-                bool is_sin = in.op == Op::Sin;
-                r = is_sin ? js : jc;
-                if (in.partner >= 0) regs[in.partner] = is_sin ? jc : js;
-                break;
+                M::sincos(A.v, s, c);
+                J js = J::chain(A, s, c, -s), jc = J::chain(A, c, -s, -c);
+                bool is_sin = IN.op == Op::Sin;
+                R = is_sin ? js : jc;
+                if (IN.partner >= 0) regs[IN.partner] = is_sin ? jc : js;
+                VECSURF_NEXT;
             }
-            case Op::Tan: {
-                T t = M::tan(a.v), s2 = one + t * t;
-                r = J::chain(a, t, s2, two * t * s2);
-                break;
+            op_Tan: {
+                T t = M::tan(A.v), s2 = one + t * t;
+                R = J::chain(A, t, s2, two * t * s2);
+                VECSURF_NEXT;
             }
-            case Op::Asin: {
-                T q = one / M::sqrt(one - a.v * a.v);
-                r = J::chain(a, M::asin(a.v), q, a.v * q * q * q);
-                break;
+            op_Asin: {
+                T q = one / M::sqrt(one - A.v * A.v);
+                R = J::chain(A, M::asin(A.v), q, A.v * q * q * q);
+                VECSURF_NEXT;
             }
-            case Op::Acos: {
-                T q = one / M::sqrt(one - a.v * a.v);
-                r = J::chain(a, M::acos(a.v), -q, -a.v * q * q * q);
-                break;
+            op_Acos: {
+                T q = one / M::sqrt(one - A.v * A.v);
+                R = J::chain(A, M::acos(A.v), -q, -A.v * q * q * q);
+                VECSURF_NEXT;
             }
-            case Op::Atan: {
-                T q = one / (one + a.v * a.v);
-                r = J::chain(a, M::atan(a.v), q, -two * a.v * q * q);
-                break;
+            op_Atan: {
+                T q = one / (one + A.v * A.v);
+                R = J::chain(A, M::atan(A.v), q, -two * A.v * q * q);
+                VECSURF_NEXT;
             }
-            case Op::Atan2: {
-                // f(y = a, x = b)
-                T r2 = a.v * a.v + b.v * b.v, ir2 = one / r2, ir4 = ir2 * ir2;
-                r = J::chain2(a, b, M::atan2(a.v, b.v), b.v * ir2, -a.v * ir2,
-                              -two * a.v * b.v * ir4, (a.v * a.v - b.v * b.v) * ir4,
-                              two * a.v * b.v * ir4);
-                break;
+            op_Atan2: {
+                // f(y = A, x = B)
+                T r2 = A.v * A.v + B.v * B.v, ir2 = one / r2, ir4 = ir2 * ir2;
+                R = J::chain2(A, B, M::atan2(A.v, B.v), B.v * ir2, -A.v * ir2,
+                              -two * A.v * B.v * ir4, (A.v * A.v - B.v * B.v) * ir4,
+                              two * A.v * B.v * ir4);
+                VECSURF_NEXT;
             }
-            case Op::Sinh: {
-                T s = M::sinh(a.v), c = M::cosh(a.v);
-                r = J::chain(a, s, c, s);
-                break;
+            op_Sinh: {
+                T s = M::sinh(A.v), c = M::cosh(A.v);
+                R = J::chain(A, s, c, s);
+                VECSURF_NEXT;
             }
-            case Op::Cosh: {
-                T s = M::sinh(a.v), c = M::cosh(a.v);
-                r = J::chain(a, c, s, c);
-                break;
+            op_Cosh: {
+                T s = M::sinh(A.v), c = M::cosh(A.v);
+                R = J::chain(A, c, s, c);
+                VECSURF_NEXT;
             }
-            case Op::Tanh: {
-                T t = M::tanh(a.v), s2 = one - t * t;
-                r = J::chain(a, t, s2, -two * t * s2);
-                break;
+            op_Tanh: {
+                T t = M::tanh(A.v), s2 = one - t * t;
+                R = J::chain(A, t, s2, -two * t * s2);
+                VECSURF_NEXT;
             }
-            case Op::Exp: {
-                T e = M::exp(a.v);
-                r = J::chain(a, e, e, e);
-                break;
+            op_Exp: {
+                T e = M::exp(A.v);
+                R = J::chain(A, e, e, e);
+                VECSURF_NEXT;
             }
-            case Op::Log: {
-                T ia = one / a.v;
-                r = J::chain(a, M::log(a.v), ia, -ia * ia);
-                break;
+            op_Log: {
+                T ia = one / A.v;
+                R = J::chain(A, M::log(A.v), ia, -ia * ia);
+                VECSURF_NEXT;
             }
-            case Op::Sqrt: {
-                T s = M::sqrt(a.v), h = T(0.5) / s;
-                r = J::chain(a, s, h, -h / (two * a.v));
-                break;
+            op_Sqrt: {
+                T s = M::sqrt(A.v), h = T(0.5) / s;
+                R = J::chain(A, s, h, -h / (two * A.v));
+                VECSURF_NEXT;
             }
-            case Op::Abs: {
-                T sg = M::sign(a.v);
-                r = J::chain(a, M::abs(a.v), sg, zero);
-                break;
+            op_Abs: {
+                T sg = M::sign(A.v);
+                R = J::chain(A, M::abs(A.v), sg, zero);
+                VECSURF_NEXT;
             }
-            case Op::Min:
-            case Op::Max: {
+            op_Min:
+            op_Max: {
                 // pick the jet of the smaller (larger) operand, component-wise
-                bool is_min = in.op == Op::Min;
-                const T &lhs = is_min ? a.v : b.v, &rhs = is_min ? b.v : a.v;
+                bool is_min = IN.op == Op::Min;
+                const T &lhs = is_min ? A.v : B.v, &rhs = is_min ? B.v : A.v;
                 J t;
-                t.v = M::select_lt(lhs, rhs, a.v, b.v);
-                t.du = M::select_lt(lhs, rhs, a.du, b.du);
-                t.dv = M::select_lt(lhs, rhs, a.dv, b.dv);
+                t.v = M::select_lt(lhs, rhs, A.v, B.v);
+                t.du = M::select_lt(lhs, rhs, A.du, B.du);
+                t.dv = M::select_lt(lhs, rhs, A.dv, B.dv);
                 if constexpr (Order == 2) {
-                    t.uu = M::select_lt(lhs, rhs, a.uu, b.uu);
-                    t.uv = M::select_lt(lhs, rhs, a.uv, b.uv);
-                    t.vv = M::select_lt(lhs, rhs, a.vv, b.vv);
+                    t.uu = M::select_lt(lhs, rhs, A.uu, B.uu);
+                    t.uv = M::select_lt(lhs, rhs, A.uv, B.uv);
+                    t.vv = M::select_lt(lhs, rhs, A.vv, B.vv);
                 }
-                r = t;
-                break;
+                R = t;
+                VECSURF_NEXT;
             }
-        }
     }
+done:
+#undef in
+#undef A
+#undef B
+#undef R
+#undef VECSURF_NEXT
     for (int c = 0; c < 3; ++c)
         out[c] = regs[program.out[c]];
 }

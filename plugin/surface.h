@@ -155,13 +155,19 @@ struct Surface {
     /// World-space F, F_u, F_v at (u, v): one point, or a packet of lanes.
     template <typename T> SurfacePointT<T> eval(const T &u, const T &v) const {
         using J = Jet<T, 1, typename LaneMathOf<T>::type>;
-        thread_local std::vector<J> regs;
-        if (regs.size() < program.size())
-            regs.resize(program.size());
         J out[3];
-        eval_object(u, v, regs.data(), out);
+        if (program.size() <= StackRegisters) {
+            J regs[StackRegisters];  // the common case: no thread-local lookup
+            eval_object(u, v, regs, out);
+        } else {
+            thread_local std::vector<J> regs;
+            if (regs.size() < program.size())
+                regs.resize(program.size());
+            eval_object(u, v, regs.data(), out);
+        }
         return to_world_point(out);
     }
+    static constexpr size_t StackRegisters = 48;
 
     /// Rows of constant u: begin_row(u) once, then eval_in_row(v) for each v
     /// (the parts of F that do not depend on v are computed once).

@@ -8,8 +8,9 @@
 #include <mitsuba/render/shape.h>
 
 #include "area_sampling.h"
-#include "domain_iteration.h"
+#include "hit_encoding.h"
 #include "tree_builder.h"
+#include "tree_traversal.h"
 #include "surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)
@@ -123,9 +124,9 @@ iteration solves o + t d = F(u, v).
 
  * - traversal_only
    - |bool|
-   - For benchmarks: Embree traverses the domains as usual, but every domain
-     reports no hit, so the shape is invisible and a render times Embree's
-     traversal of the domains and Mitsuba's callbacks alone. (Default: |false|)
+   - For benchmarks: every ray walks the tree as usual, but every domain
+     reports no hit, so the shape is invisible and a render times the walk
+     and Mitsuba's callback alone. (Default: |false|)
 
  * - to_world
    - |transform|
@@ -140,7 +141,8 @@ inside a cell; ``pdf_position`` reads ``uv``, which every interaction fills; a
 textured radiance samples through ``eval_parameterization``. Only a shape with an
 emitter builds the table; ``str(shape)`` says whether it has one.
 
-The hit carries (u, v) in ``prim_uv``; ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
+The preliminary hit carries the surface and its (u, v) in ``prim_uv``, as fixed-point
+numbers (see ``hit_encoding.h``: read ``si.uv`` and ``si.prim_index`` instead); ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
 F_u x F_v normalized, ``dp_du``/``dp_dv`` are the derivatives with respect to that
 ``uv`` (only when the ray flags ask for them or for a shading frame), and
 ``dn_du``/``dn_dv`` come from exact second derivatives when the ray flags ask for them. ``prim_index`` of the interaction is the surface that was hit
@@ -149,11 +151,13 @@ N surfaces lays their uv squares side by side: surface k's (u, v) maps to
 ``uv = ((k + (u - u_min)/(u_max - u_min)) / N, (v - v_min)/(v_max - v_min))``, and
 ``eval_parameterization(uv)`` returns the point of that uv. Where F_u x F_v vanishes (a
 pole, a patch edge collapsed to one point) the normal is taken a hair inside the
-parameter rectangle: the limit normal, never NaN. Each leaf domain that holds the surface is one primitive of the
-scene's Embree BVH. In the ``llvm_*`` variants a direct call of
-``shape.ray_intersect_preliminary(ray)`` walks the whole classification tree and
-returns the scene's hit; in the ``scalar_*`` variants it tests domain ``prim_index``
-only, as Embree does. The ``cuda_*`` variants cannot trace it (see below).
+parameter rectangle: the limit normal, never NaN. The shape is one primitive of the
+scene's Embree BVH: a ray that enters its box walks the classification tree's octree
+front to back (``tree_traversal.h``) and runs the per-domain iteration in the leaves it
+meets, until no box begins before the nearest root found. Direct calls
+(``shape.ray_intersect(ray)``, ``ray_test``, ``ray_intersect_preliminary``) walk the
+same tree in every variant and return the scene's hit. The ``cuda_*`` variants cannot
+trace it (see below).
 
 .. tabs::
     .. code-tab:: xml
@@ -181,8 +185,6 @@ public:
 
     /// Samples the default min_distance may use (see the parameter table).
     static constexpr uint64_t DefaultSampleBudget = 1ull << 21;
-    /// Lanes of an Embree packet that run the iteration side by side.
-    static constexpr uint32_t PacketWidth = 4;
 
 private:
     /// A surface's parameter ranges as the interaction reads them (see upload_figure).
@@ -284,6 +286,8 @@ public:
         }
         m_min_distance_used = m_tree.stats.min_distance;
         m_iteration = std::make_unique<vecsurf::DomainIteration>(surfaces, m_tree);
+        m_traversal = std::make_unique<vecsurf::TreeTraversal>(m_tree, *m_iteration);
+        m_encoding = std::make_unique<vecsurf::HitEncoding>(surfaces.size());
         m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
         m_surface_area = m_area_cells.total;
         m_has_singular = false;
@@ -331,11 +335,7 @@ public:
                 std::copy(e.control.begin(), e.control.end(), m_control.begin() + stride * k);
             }
         }
-        std::vector<uint32_t> prim_surface(m_tree.domains.size());
-        for (size_t d = 0; d < m_tree.domains.size(); ++d)
-            prim_surface[d] = m_tree.domains[d].surface;
         m_ranges_buf = dr::load<FloatBuffer>(m_ranges.data(), m_ranges.size());
-        m_prim_surface = dr::load<UInt32Buffer>(prim_surface.data(), prim_surface.size());
         if (m_is_patches)
             m_control_buf = dr::load<Float64Buffer>(m_control.data(), m_control.size());
     }
@@ -403,15 +403,14 @@ public:
         return r;
     }
 
-    ScalarBoundingBox3f bbox() const override { return to_bbox(m_tree.root); }
+    /// The bounds of every domain's box grown by the margin and met with the
+    /// bounds of its pieces: no root is accepted outside.
+    ScalarBoundingBox3f bbox() const override { return to_bbox(m_traversal->bounds()); }
 
-    /// The domain's box, shrunk to the bounds of the pieces it holds: a root
-    /// is accepted only inside both, so Embree may cull the rest.
-    ScalarBoundingBox3f bbox(ScalarIndex index) const override {
-        return to_bbox(m_tree.primitive_bounds(index));
-    }
+    /// One primitive: the shape walks its own tree (tree_traversal.h).
+    ScalarBoundingBox3f bbox(ScalarIndex) const override { return bbox(); }
 
-    ScalarSize primitive_count() const override { return (ScalarSize) m_tree.domains.size(); }
+    ScalarSize primitive_count() const override { return 1; }
 
     Float surface_area() const override { return Float((ScalarFloat) m_surface_area); }
 
@@ -503,79 +502,77 @@ public:
     //! @{ \name Ray tracing routines
     // =============================================================
 
+    /// One ray through the whole tree: (valid, t, the encoded prim_uv).
+    bool trace(const vecsurf::RayD &ray, bool any_hit, float &t, float uv[2]) const {
+        vecsurf::Hit h = m_traversal->intersect(ray, any_hit, m_traversal_only);
+        if (!h.valid()) return false;
+        uint32_t surface = m_tree.domains[h.domain].surface;
+        const vecsurf::Surface &S = m_figure.surfaces[surface];
+        t = (float) h.t;
+        m_encoding->encode(surface, (h.u - S.u_min) / (S.u_max - S.u_min),
+                           (h.v - S.v_min) / (S.v_max - S.v_min), uv);
+        return true;
+    }
+
+    /// Every call, from Embree (one primitive: prim_index is 0) or direct,
+    /// walks the whole tree for each ray.
     template <typename FloatP, typename Ray3fP>
     std::tuple<dr::mask_t<FloatP>, FloatP, Point<FloatP, 2>, dr::uint32_array_t<FloatP>,
                dr::uint32_array_t<FloatP>>
-    ray_intersect_preliminary_impl(const Ray3fP &ray, ScalarIndex prim_index,
+    ray_intersect_preliminary_impl(const Ray3fP &ray, ScalarIndex /* prim_index */,
                                    dr::mask_t<FloatP> active, bool any_hit = false) const {
         using MaskP = dr::mask_t<FloatP>;
         using UInt32P = dr::uint32_array_t<FloatP>;
         using Point2fP = Point<FloatP, 2>;
 
         if constexpr (dr::is_jit_v<FloatP>) {
-            // A direct call (Embree never calls the JIT version): walk the tree
-            return intersect_tree_jit<FloatP>(ray, active && !m_traversal_only);
+            return intersect_tree_jit<FloatP>(ray, active, any_hit);
         } else if constexpr (dr::is_array_v<FloatP>) {
-            // An Embree packet: its live lanes, gathered PacketWidth at a time,
-            // run the iteration side by side
-            using D = dr::Packet<double, PacketWidth>;
-            constexpr uint32_t N = (uint32_t) dr::size_v<FloatP>;
-#if defined(VECSURF_COUNTERS)
-            ++vecsurf::counters.packets;
-            vecsurf::counters.lanes += (uint64_t) dr::count(active);
-#endif
-            active = m_traversal_only ? MaskP(false)
-                                      : m_iteration->may_hit<FloatP>(ray, (uint32_t) prim_index, active);
-            if (dr::none(active))
-                return { active, dr::Infinity<FloatP>, dr::zeros<Point2fP>(),
-                         UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
-            // Through memory: o, d, maxt and the mask, one array each
-            alignas(64) float in[8][N], out[3][N];
+            // An Embree packet: its live rays one after another
+            constexpr size_t N = dr::size_v<FloatP>;
+            VECSURF_COUNT(packets);
+            alignas(64) float in[7][N], out[3][N];
             for (int a = 0; a < 3; ++a) {
-                dr::store(in[a], ray.o[a]);
-                dr::store(in[3 + a], ray.d[a]);
+                dr::store_aligned(in[a], ray.o[a]);
+                dr::store_aligned(in[3 + a], ray.d[a]);
             }
-            dr::store(in[6], ray.maxt);
-            dr::store(in[7], dr::select(active, FloatP(1.f), FloatP(0.f)));
-            dr::store(out[0], dr::Infinity<FloatP>);
-            dr::store(out[1], dr::zeros<FloatP>());
-            dr::store(out[2], dr::zeros<FloatP>());
-            alignas(64) uint32_t lane[N + PacketWidth], n = 0;
-            for (uint32_t i = 0; i < N; ++i)
-                if (in[7][i] != 0.f) lane[n++] = i;
-            using FloatW = dr::Packet<float, PacketWidth>;
-            using UInt32W = dr::Packet<uint32_t, PacketWidth>;
-            for (uint32_t i = n; i < N + PacketWidth; ++i) lane[i] = lane[0];  // not live
-            for (uint32_t g = 0; g < n; g += PacketWidth) {
-                UInt32W index = dr::load<UInt32W>(lane + g);
-                vecsurf::RayT<D> r;
-                for (int a = 0; a < 3; ++a) {
-                    r.o[a] = D(dr::gather<FloatW>(in[a], index));
-                    r.d[a] = D(dr::gather<FloatW>(in[3 + a], index));
+            dr::store_aligned(in[6], ray.maxt);
+            alignas(64) uint32_t live[N], found[N];
+            dr::store_aligned(live, dr::select(active, UInt32P(1), UInt32P(0)));
+            for (size_t i = 0; i < N; ++i) {
+                found[i] = 0;
+                out[0][i] = dr::Infinity<float>;
+                out[1][i] = out[2][i] = 0.f;
+                if (!live[i]) continue;
+                vecsurf::RayD r;
+                r.o = vecsurf::Vec3(in[0][i], in[1][i], in[2][i]);
+                r.d = vecsurf::Vec3(in[3][i], in[4][i], in[5][i]);
+                r.maxt = in[6][i];
+#if defined(VECSURF_DUMP)
+                {
+                    static std::mutex m;
+                    static FILE *f = fopen(getenv("VECSURF_DUMP"), "wb");
+                    float rec[8] = { in[0][i], in[1][i], in[2][i], in[3][i], in[4][i], in[5][i], in[6][i], (float) any_hit };
+                    std::lock_guard<std::mutex> g(m);
+                    fwrite(rec, sizeof(rec), 1, f);
                 }
-                r.maxt = D(dr::gather<FloatW>(in[6], index));
-                dr::mask_t<D> live = dr::arange<D>() < (double) (n - g);
-                vecsurf::HitT<D> h =
-                    m_iteration->intersect_domain(r, (uint32_t) prim_index, any_hit, live);
-                alignas(64) double found[3][PacketWidth];
-                dr::store(found[0], h.t);
-                dr::store(found[1], h.u);
-                dr::store(found[2], h.v);
-                for (uint32_t k = 0; k < PacketWidth && g + k < n; ++k)
-                    for (int c = 0; c < 3; ++c) out[c][lane[g + k]] = (float) found[c][k];
+#endif
+                float uv[2];
+                if (trace(r, any_hit, out[0][i], uv)) {
+                    found[i] = 1;
+                    out[1][i] = uv[0];
+                    out[2][i] = uv[1];
+                }
             }
-            FloatP t = dr::load<FloatP>(out[0]);
-            MaskP hit = active && t < dr::Infinity<FloatP>;
-            return { hit, t, Point2fP(dr::load<FloatP>(out[1]), dr::load<FloatP>(out[2])),
-                     UInt32P((uint32_t) -1), UInt32P((uint32_t) prim_index) };
+            MaskP hit = dr::load_aligned<UInt32P>(found) != 0u;
+            return { hit, dr::load_aligned<FloatP>(out[0]),
+                     Point2fP(dr::load_aligned<FloatP>(out[1]), dr::load_aligned<FloatP>(out[2])),
+                     UInt32P((uint32_t) -1), UInt32P(0u) };
         } else {
-            if (!active || m_traversal_only)
+            float t, uv[2];
+            if (!active || !trace(to_double(ray), any_hit, t, uv))
                 return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
-            vecsurf::Hit h = m_iteration->intersect_domain(to_double(ray), (uint32_t) prim_index, any_hit);
-            if (!h.valid())
-                return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
-            return { true, (FloatP) h.t, Point2fP((FloatP) h.u, (FloatP) h.v),
-                     (uint32_t) -1, (uint32_t) prim_index };
+            return { true, (FloatP) t, Point2fP(uv[0], uv[1]), (uint32_t) -1, 0u };
         }
     }
 
@@ -597,12 +594,13 @@ public:
         if (!m_is_instance && recursion_depth > 0)
             return dr::zeros<SurfaceInteraction3f>();
 
-        // The primitive (a domain and one surface of its L_surf) names the surface
-        UInt32 surface(0u);
-        if (surface_count() > 1)
-            surface = dr::gather<UInt32>(m_prim_surface, pi.prim_index, active);
-        SurfaceInteraction3f si = interaction_at(pi.prim_uv.x(), pi.prim_uv.y(), surface,
-                                                 ray_flags, active);
+        // prim_uv carries the surface and its (u, v) (hit_encoding.h)
+        UInt32 surface;
+        Float su, sv;
+        m_encoding->decode(pi.prim_uv.x(), pi.prim_uv.y(), surface, su, sv);
+        Ranges R = ranges_of(surface, active);
+        SurfaceInteraction3f si = interaction_at(R.u_min + su * R.su, R.v_min + sv * R.sv,
+                                                 surface, ray_flags, active);
         si.t = dr::select(active, pi.t, dr::Infinity<Float>);
         return si;
     }
@@ -702,6 +700,7 @@ public:
 #if defined(VECSURF_COUNTERS)
             << "  counters = packets " << vecsurf::counters.packets << " lanes "
             << vecsurf::counters.lanes << " domains " << vecsurf::counters.domains
+            << " nodes " << vecsurf::counters.nodes
             << " pieces " << vecsurf::counters.pieces << " newton " << vecsurf::counters.newton
             << " evals " << vecsurf::counters.evals << " hits " << vecsurf::counters.hits
             << " fails " << vecsurf::counters.fails << " beyond " << vecsurf::counters.beyond
@@ -965,7 +964,7 @@ private:
     template <typename FloatP, typename Ray3fP>
     std::tuple<dr::mask_t<FloatP>, FloatP, Point<FloatP, 2>, dr::uint32_array_t<FloatP>,
                dr::uint32_array_t<FloatP>>
-    intersect_tree_jit(const Ray3fP &ray, dr::mask_t<FloatP> active) const {
+    intersect_tree_jit(const Ray3fP &ray, dr::mask_t<FloatP> active, bool any_hit) const {
         using UInt32P = dr::uint32_array_t<FloatP>;
         using UInt32D = dr::detached_t<UInt32P>;
         using FloatD = dr::detached_t<FloatP>;
@@ -977,7 +976,7 @@ private:
         std::vector<uint32_t> act = to_host(dr::select(active, UInt32D(1), UInt32D(0)), n);
 
         std::vector<float> t(n, dr::Infinity<float>), u(n, 0.f), v(n, 0.f);
-        std::vector<uint32_t> valid(n, 0), prim(n, 0);
+        std::vector<uint32_t> valid(n, 0);
         auto work = [&](size_t b, size_t e) {
             for (size_t i = b; i < e; ++i) {
                 if (!act[i]) continue;
@@ -985,13 +984,11 @@ private:
                 r.o = vecsurf::Vec3(c[0][i], c[1][i], c[2][i]);
                 r.d = vecsurf::Vec3(c[3][i], c[4][i], c[5][i]);
                 r.maxt = maxt[i];
-                vecsurf::Hit h = m_iteration->intersect_tree(r);
-                if (!h.valid()) continue;
-                t[i] = (float) h.t;
-                u[i] = (float) h.u;
-                v[i] = (float) h.v;
+                float uv[2];
+                if (!trace(r, any_hit, t[i], uv)) continue;
+                u[i] = uv[0];
+                v[i] = uv[1];
                 valid[i] = 1;
-                prim[i] = h.domain;
             }
         };
         size_t threads = std::max(1u, std::thread::hardware_concurrency());
@@ -1005,14 +1002,15 @@ private:
         Point<FloatP, 2> uv(FloatP(dr::load<FloatD>(u.data(), n)),
                             FloatP(dr::load<FloatD>(v.data(), n)));
         UInt32P vv = UInt32P(dr::load<UInt32D>(valid.data(), n));
-        UInt32P pp = UInt32P(dr::load<UInt32D>(prim.data(), n));
-        return { vv != 0u, tt, uv, UInt32P((uint32_t) -1), pp };
+        return { vv != 0u, tt, uv, UInt32P((uint32_t) -1), UInt32P(0u) };
     }
 
     Figure m_figure;
     vecsurf::TreeParameters m_params;
     vecsurf::Tree m_tree;
     std::unique_ptr<vecsurf::DomainIteration> m_iteration;
+    std::unique_ptr<vecsurf::TreeTraversal> m_traversal;
+    std::unique_ptr<vecsurf::HitEncoding> m_encoding;
     double m_surface_area = 0;
     vecsurf::AreaCells m_area_cells;
     DiscreteDistribution<Float> m_area_distr;  ///< empty unless the shape emits
@@ -1025,7 +1023,6 @@ private:
     std::vector<float> m_ranges;
     std::vector<double> m_control;   ///< patches elevated to (m_deg_u, m_deg_v)
     FloatBuffer m_ranges_buf;
-    UInt32Buffer m_prim_surface;     ///< surface of each primitive
     Float64Buffer m_control_buf;
     bool m_is_patches = false;
     int m_deg_u = 0, m_deg_v = 0;

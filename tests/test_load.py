@@ -1,5 +1,6 @@
 """The plugin loads from XML, from a dict and through the stock `mitsuba` command."""
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -34,11 +35,13 @@ def test_load_xml_and_dict(variant):
     scene = mi.load_string(XML)
     (shape,) = scene.shapes()
     assert shape.class_name() == "VectorSurface"
-    assert shape.primitive_count() > 8
+    # One Embree primitive: the shape walks its own tree of domains
+    assert shape.primitive_count() == 1
+    assert int(re.search(r"domains = (\d+)", str(shape)).group(1)) > 8
     # The torus' area is 4 pi^2 R r; the rotation does not change it
     assert abs(float(dr_scalar(shape.surface_area())) - 4 * np.pi**2 * 0.35) < 1e-6 * 13.8
     d = mi.load_dict(dict(TORUS))
-    assert d.primitive_count() > 8
+    assert d.primitive_count() == 1
     bb = d.bbox()
     assert np.allclose(np.array(bb.min), [-1.35, -1.35, -0.35], atol=1e-2)
     assert np.allclose(np.array(bb.max), [1.35, 1.35, 0.35], atol=1e-2)

@@ -70,9 +70,9 @@ def test_compute_all_fills_everything(variant):
 
 @pytest.mark.parametrize("variant", ["scalar_rgb", "llvm_ad_rgb"])
 def test_traversal_only_reports_no_hit(variant):
-    """`traversal_only` (the bench's floor): the same tree and Embree primitives,
+    """`traversal_only` (the bench's floor): the same tree and the same walk,
     every ray that hits the shape without it misses with it, through the scene
-    and (llvm: a walk of the whole tree) through a direct call of the shape."""
+    and through a direct call of the shape (which walks the whole tree)."""
     mi.set_variant(variant)
     rng = np.random.default_rng(5)
     n = 64 if variant.startswith("scalar") else 2000
@@ -86,9 +86,11 @@ def test_traversal_only_reports_no_hit(variant):
                               "s": dict(SPHERE, a=2.0, gamma=2.0**-7, traversal_only=only)})
         shape = scene.shapes()[0]
         if variant.startswith("scalar"):
-            hits, direct = 0, None  # a scalar direct call asks one primitive only
+            hits, direct = 0, 0
             for k in range(n):
-                hits += bool(scene.ray_test(mi.Ray3f(mi.Point3f(o[k]), mi.Vector3f(d[k]))))
+                ray = mi.Ray3f(mi.Point3f(o[k]), mi.Vector3f(d[k]))
+                hits += bool(scene.ray_test(ray))
+                direct += bool(shape.ray_test(ray))
         else:
             ray = mi_rays(o.astype(np.float32), d.astype(np.float32))
             hits = int(np.sum(np.array(scene.ray_intersect_preliminary(ray).is_valid())))
@@ -96,7 +98,6 @@ def test_traversal_only_reports_no_hit(variant):
             direct = int(np.sum(np.array(shape.ray_intersect_preliminary(ray).is_valid())))
             dr.sync_thread()
         counts[only] = (hits, direct)
-        assert shape.primitive_count() > 1
     scalar = variant.startswith("scalar")
-    assert counts[False] == ((1 if scalar else 2) * n, None if scalar else n)
-    assert counts[True] == (0, None if scalar else 0)
+    assert counts[False] == ((1 if scalar else 2) * n, n)
+    assert counts[True] == (0, 0)

@@ -28,7 +28,7 @@ def test_stats_present_and_consistent(variant_scalar):
         assert f in s, f"str(shape) lacks '{f}'"
     # Leaves with samples plus the ones added by neighbour inclusion are the domains
     assert s["surface_leaves"] + s["neighbor_leaves"] == s["domains"]
-    assert s["domains"] == shape.primitive_count()
+    assert shape.primitive_count() == 1  # the shape walks the domains itself
     assert s["surface_leaves"] <= s["leaves"]
     # An octree: every internal node has 8 children
     assert s["nodes"] == 1 + 8 * ((s["nodes"] - s["leaves"]))

@@ -1,0 +1,330 @@
+/*
+    tree_traversal.h -- how a ray reaches the domains. The paper's octree is
+    the acceleration structure: a ray descends it front to back, and each
+    leaf domain it meets runs the per-domain iteration (domain_iteration.h).
+
+    For the walk the octree is stored as wide nodes: a node's children
+    (octree children, or the domains of a leaf, one per surface of its
+    L_surf) sit side by side, each bounded by what it can report (the
+    domains' boxes grown by the margin and met with the bounds of their
+    pieces), so that one AVX instruction tests a ray against all eight.
+    Octree nodes with a single occupied child are skipped, and a child node
+    is opened into its parent while its children fit. The walk visits the
+    children nearest first, keeps the nearest root found so far, and prunes
+    every box that begins beyond it: the nearest root of the whole surface,
+    with one call from Mitsuba per ray.
+*/
+
+#pragma once
+
+#include "domain_iteration.h"
+
+#include <drjit/packet.h>
+
+#include <immintrin.h>
+#include <optional>
+
+namespace vecsurf {
+
+/// Up to eight children side by side, one AVX register per coordinate bound.
+/// A child >= 0 is a node, < 0 the leaf -1 - child; an empty slot has
+/// lo = +inf and hi = -inf, which no ray enters.
+struct alignas(32) WideNode {
+    static constexpr int Width = 8;
+    float bound[6][Width];  ///< lo x, y, z, then hi x, y, z
+    int32_t child[Width];
+};
+
+/// A leaf of the walk: one piece of one domain's L_surf.
+struct LeafPiece {
+    uint32_t domain, piece, surface;
+};
+
+class TreeTraversal {
+public:
+    TreeTraversal(const Tree &tree, const DomainIteration &iteration)
+        : m_tree(tree), m_iteration(iteration) {
+        build();
+    }
+
+    /// The nearest root of o + t d = F(u, v), t in [0, maxt], over all
+    /// domains; with `any_hit` (shadow rays) the first one found. With
+    /// `traversal_only` the walk is done and every domain reports no root.
+    Hit intersect(const RayD &ray, bool any_hit, bool traversal_only = false) const {
+        Hit best;
+        VECSURF_COUNT(lanes);
+        Walk walk(*this, ray);
+        std::optional<DomainIteration::PreparedRay<double>> pr;  // when a leaf is reached
+        // Pieces the ray crosses at most once where that crossing is known (a
+        // piece lies in several domains): nothing nearer there
+        uint32_t best_piece = (uint32_t) -1;
+        Settled settled;
+        for (int32_t leaf; (leaf = walk.next_leaf()) >= 0;) {
+            if (traversal_only) continue;
+            const LeafPiece &lp = m_leaves[(size_t) leaf];
+            if ((lp.piece == best_piece && best.single) || settled.has(lp.piece)) continue;
+            if (!pr) pr.emplace(m_iteration.prepare(ray));
+            pr->ray.maxt = std::min(ray.maxt, best.t);
+            const Piece *piece = &m_tree.pieces[lp.piece];
+            BoxT<double> box(m_tree.domains[lp.domain].box.expanded(m_tree.margin));
+            Hit h = m_iteration.intersect_piece(*pr, PieceT<double>(&piece), box, any_hit);
+            if (h.settled) settled.add(lp.piece);
+            if (h.t < best.t) {
+                best = h;
+                best.domain = lp.domain;
+                best_piece = lp.piece;
+                if (any_hit) break;
+                walk.shorten(h.t);
+            }
+        }
+        return best;
+    }
+
+    /// The last few pieces a ray crosses only outside [0, maxt].
+    struct Settled {
+        static constexpr int Size = 4;
+        uint32_t piece[Size] = { (uint32_t) -1, (uint32_t) -1, (uint32_t) -1, (uint32_t) -1 };
+        int next = 0;
+        bool has(uint32_t p) const {
+            return piece[0] == p || piece[1] == p || piece[2] == p || piece[3] == p;
+        }
+        void add(uint32_t p) {
+            piece[next] = p;
+            next = (next + 1) % Size;
+        }
+    };
+
+    /// The bounds of everything the tree can report.
+    const Box &bounds() const { return m_bounds; }
+    size_t node_count() const { return m_nodes.size(); }
+    uint64_t memory_bytes() const {
+        return m_nodes.size() * sizeof(WideNode) + m_leaves.size() * sizeof(LeafPiece);
+    }
+
+private:
+    static constexpr int32_t Empty = std::numeric_limits<int32_t>::min();
+    /// Depth of the octree (<= 20) plus the levels that split a leaf of many
+    /// surfaces (<= 7), times the 7 siblings each level leaves on the stack.
+    static constexpr int MaxDepth = 28;
+    static constexpr int StackSize = 7 * MaxDepth + 1;
+    /// 1 + 2 gamma_3: slab distances carry at most three roundings.
+    static constexpr float RoundingSlack = 1.f + 2.f * (3.f * 5.96046448e-8f) / (1.f - 3.f * 5.96046448e-8f);
+
+    /// One ray's descent, nearest boxes first: next_leaf() gives the leaves it
+    /// enters in turn, each beginning before the nearest root so far.
+    class Walk {
+    public:
+        Walk(const TreeTraversal &tree, const RayD &ray) : m_t(tree) {
+            // The ray in single precision, for the boxes (which are rounded outwards)
+            for (int a = 0; a < 3; ++a) {
+                float d = (float) ray.d[a];
+                // A zero component would give 0 * inf = NaN on a face
+                if (d == 0.f) d = std::copysign(1e-30f, d);
+                m_org[a] = _mm256_set1_ps((float) ray.o[a]);
+                m_rcp[a] = _mm256_set1_ps(1.f / d);
+                m_near[a] = d < 0.f ? 3 + a : a;
+                m_far[a] = d < 0.f ? a : 3 + a;
+            }
+            m_limit = round_up(ray.maxt);
+            if (tree.m_root != Empty) m_stack[m_top++] = { tree.m_root, 0.f };
+        }
+
+        /// No box beyond t needs a visit: a root at t is known.
+        void shorten(double t) { m_limit = std::min(m_limit, round_up(t)); }
+        void finish() { m_top = 0; }
+
+        /// The next leaf the ray enters, or -1.
+        int32_t next_leaf() {
+            while (m_top > 0) {
+                Item item = m_stack[--m_top];
+                if (item.t > m_limit) continue;  // begins beyond the nearest root so far
+                // Down the nearest child, the others onto the stack
+                while (item.ref >= 0) {
+                    const WideNode &n = m_t.m_nodes[(size_t) item.ref];
+                    VECSURF_COUNT(nodes);
+                    __m256 tnear = _mm256_setzero_ps(), tfar = _mm256_set1_ps(m_limit);
+                    for (int a = 0; a < 3; ++a) {
+                        __m256 t0 = _mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(n.bound[m_near[a]]), m_org[a]), m_rcp[a]),
+                               t1 = _mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(n.bound[m_far[a]]), m_org[a]), m_rcp[a]);
+                        tnear = _mm256_max_ps(tnear, t0);
+                        tfar = _mm256_min_ps(tfar, t1);
+                    }
+                    // Allow for the rounding of the slab distances (Ize 2013)
+                    uint32_t hit = (uint32_t) _mm256_movemask_ps(
+                        _mm256_cmp_ps(tnear, _mm256_mul_ps(tfar, _mm256_set1_ps(RoundingSlack)), _CMP_LE_OQ));
+                    if (!hit) break;
+                    alignas(32) float tn[WideNode::Width];
+                    _mm256_store_ps(tn, tnear);
+                    int c = __builtin_ctz(hit);
+                    hit &= hit - 1;
+                    item = { n.child[c], tn[c] };
+                    // More than one: keep the nearest, the rest sorted on the stack
+                    int first = m_top;
+                    for (; hit; hit &= hit - 1) {
+                        int b = __builtin_ctz(hit);
+                        Item it{ n.child[b], tn[b] };
+                        if (it.t < item.t) std::swap(it, item);
+                        int k = m_top++;
+                        while (k > first && m_stack[k - 1].t < it.t) {
+                            m_stack[k] = m_stack[k - 1];
+                            --k;
+                        }
+                        m_stack[k] = it;
+                    }
+                }
+                if (item.ref < 0) return -1 - item.ref;
+            }
+            return -1;
+        }
+
+    private:
+        struct Item { int32_t ref; float t; };
+        const TreeTraversal &m_t;
+        __m256 m_org[3], m_rcp[3];
+        int m_near[3], m_far[3];  ///< the bound met first along each axis: lo, or hi when d < 0
+        float m_limit;
+        int m_top = 0;
+        Item m_stack[StackSize];
+    };
+
+    /// A child while building: a leaf, or a node with its own children.
+    struct Entry {
+        Box box;
+        int32_t leaf = -1;           ///< >= 0: a LeafPiece
+        std::vector<Entry> kids;     ///< otherwise: a node's children
+        double area() const {
+            Vec3 e = box.extent();
+            return e.x * e.y + e.y * e.z + e.z * e.x;
+        }
+    };
+
+    static Box bound(const std::vector<Entry> &kids) {
+        Box b{ Vec3(1e300, 1e300, 1e300), Vec3(-1e300, -1e300, -1e300) };
+        for (const Entry &k : kids) b = join(b, k.box);
+        return b;
+    }
+
+    /// The entries of octree node `node`: a node with two or more occupied
+    /// children, or its one occupied descendant, or nothing.
+    void collect(uint32_t node, std::vector<Entry> &out) {
+        const Node &nd = m_tree.nodes[node];
+        std::vector<Entry> kids;
+        if (nd.first_child < 0) {
+            for (uint32_t q = 0; nd.domain >= 0 && q < nd.domain_count; ++q) {
+                uint32_t d = (uint32_t) nd.domain + q;
+                const Domain &dom = m_tree.domains[d];
+                Box box = dom.box.expanded(m_tree.margin);
+                for (uint32_t k = 0; k < dom.piece_count; ++k) {
+                    uint32_t p = m_tree.piece_index[dom.piece_begin + k];
+                    Box b = Box(m_tree.pieces[p].aabb), met;
+                    bool empty = false;
+                    for (int a = 0; a < 3; ++a) {
+                        met.lo[a] = std::max(b.lo[a], box.lo[a]);
+                        met.hi[a] = std::min(b.hi[a], box.hi[a]);
+                        empty |= met.lo[a] > met.hi[a];
+                    }
+                    if (empty) continue;  // no root of this piece is accepted here
+                    Entry e;
+                    e.box = met;
+                    e.leaf = (int32_t) m_leaves.size();
+                    m_leaves.push_back({ d, p, m_tree.pieces[p].surface });
+                    kids.push_back(std::move(e));
+                }
+            }
+        } else {
+            for (int c = 0; c < 8; ++c) collect((uint32_t) nd.first_child + c, kids);
+        }
+        if (kids.size() == 1) {
+            out.push_back(std::move(kids[0]));
+        } else if (!kids.empty()) {
+            Entry e;
+            e.box = bound(kids);
+            e.kids = std::move(kids);
+            out.push_back(std::move(e));
+        }
+    }
+
+    /// Give every node at most Width children: open child nodes while they fit
+    /// (largest first), and group the children of a node that has too many.
+    static void shape(Entry &e) {
+        if (e.leaf >= 0) return;
+        while (e.kids.size() > (size_t) WideNode::Width) {
+            // A leaf of many surfaces: group along the longest axis
+            Vec3 ext = e.box.extent();
+            int axis = ext.x > ext.y ? (ext.x > ext.z ? 0 : 2) : (ext.y > ext.z ? 1 : 2);
+            std::sort(e.kids.begin(), e.kids.end(), [&](const Entry &a, const Entry &b) {
+                return a.box.center()[axis] < b.box.center()[axis];
+            });
+            size_t n = e.kids.size(), groups = std::min<size_t>(WideNode::Width, (n + 7) / 8);
+            std::vector<Entry> grouped(groups);
+            for (size_t k = 0; k < n; ++k) grouped[k * groups / n].kids.push_back(std::move(e.kids[k]));
+            for (Entry &g : grouped) g.box = bound(g.kids);
+            e.kids = std::move(grouped);
+        }
+        for (;;) {
+            int best = -1;
+            for (size_t k = 0; k < e.kids.size(); ++k) {
+                const Entry &c = e.kids[k];
+                if (c.leaf >= 0 || e.kids.size() - 1 + c.kids.size() > (size_t) WideNode::Width)
+                    continue;
+                if (best < 0 || c.area() > e.kids[(size_t) best].area()) best = (int) k;
+            }
+            if (best < 0) break;
+            Entry opened = std::move(e.kids[(size_t) best]);
+            e.kids.erase(e.kids.begin() + best);
+            for (Entry &c : opened.kids) e.kids.push_back(std::move(c));
+        }
+        for (Entry &c : e.kids) shape(c);
+    }
+
+    /// Store node e (depth first, so that a subtree is contiguous).
+    int32_t emit(const Entry &e, int depth = 1) {
+        if (e.leaf >= 0) return -1 - e.leaf;
+        if (depth > MaxDepth) throw TreeError("the classification tree is too deep to walk");
+        int32_t index = (int32_t) m_nodes.size();
+        m_nodes.emplace_back();
+        WideNode n;
+        for (int c = 0; c < WideNode::Width; ++c) {
+            for (int a = 0; a < 3; ++a) {
+                n.bound[a][c] = std::numeric_limits<float>::infinity();
+                n.bound[3 + a][c] = -std::numeric_limits<float>::infinity();
+            }
+            n.child[c] = Empty;
+        }
+        for (size_t c = 0; c < e.kids.size(); ++c) {
+            Boxf b(e.kids[c].box);
+            for (int a = 0; a < 3; ++a) {
+                n.bound[a][c] = b.lo[a];
+                n.bound[3 + a][c] = b.hi[a];
+            }
+            n.child[c] = emit(e.kids[c], depth + 1);
+        }
+        m_nodes[(size_t) index] = n;
+        return index;
+    }
+
+    void build() {
+        std::vector<Entry> top;
+        m_nodes.clear();
+        m_leaves.clear();
+        collect(0, top);
+        if (top.empty()) {
+            m_root = Empty;
+            m_bounds = m_tree.root;
+            return;
+        }
+        Entry &root = top[0];
+        shape(root);
+        m_bounds = root.box;
+        m_root = emit(root);
+    }
+
+    const Tree &m_tree;
+    const DomainIteration &m_iteration;
+    std::vector<WideNode> m_nodes;
+    std::vector<LeafPiece> m_leaves;
+    int32_t m_root = Empty;
+    Box m_bounds;
+};
+
+} // namespace vecsurf
