@@ -8,6 +8,7 @@
 #include <mitsuba/render/shape.h>
 
 #include "area_sampling.h"
+#include "figure_interaction.h"
 #include "hit_encoding.h"
 #include "tree_builder.h"
 #include "tree_traversal.h"
@@ -187,23 +188,13 @@ public:
     static constexpr uint64_t DefaultSampleBudget = 1ull << 21;
 
 private:
-    /// A surface's parameter ranges as the interaction reads them (see upload_figure).
-    struct Ranges {
-        Float u_lo, u_hi, v_lo, v_hi, u_min, v_min, su, sv;
-    };
+    using Ranges = typename FigureInteraction<Float, Spectrum>::Ranges;
+    using ParameterPoint = typename FigureInteraction<Float, Spectrum>::ParameterPoint;
+    using WorldJets = typename FigureInteraction<Float, Spectrum>::WorldJets;
 
-    /// A point of the figure in parameters: (u, v) of `surface`.
-    struct ParameterPoint {
-        Float u, v;
-        UInt32 surface;
-        Ranges R;
-    };
+    size_t surface_count() const { return m_figure.surfaces.size(); }
 
-    /// F and its derivatives at a parameter point, in world space.
-    struct WorldJets {
-        Point3f p;
-        Vector3f fu, fv, fuu, fuv, fvv;
-    };
+public:
 
 public:
 
@@ -215,8 +206,8 @@ public:
                   "llvm_ad_spectral (and _polarized), or scalar_rgb, scalar_spectral, "
                   "scalar_spectral_polarized.");
 
-        m_flip_normals = props.get<bool>("flip_normals", false);
-        m_compute_all = props.get<bool>("compute_all", false);
+        m_options.flip_normals = props.get<bool>("flip_normals", false);
+        m_options.compute_all = props.get<bool>("compute_all", false);
         m_traversal_only = props.get<bool>("traversal_only", false);
         m_figure = read_figure(props, "vectorsurface");
         read_tree_parameters(props);
@@ -290,54 +281,9 @@ public:
         m_encoding = std::make_unique<vecsurf::HitEncoding>(surfaces.size());
         m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
         m_surface_area = m_area_cells.total;
-        m_has_singular = false;
-        for (const auto &s : surfaces) m_has_singular |= find_singular(s);
-        upload_figure();
+        m_interaction.upload(surfaces);
         if (this->is_emitter())
             build_area_sampling();
-    }
-
-    /// Per surface, what the interaction reads: the parameter ranges (and
-    /// floats that lie inside them), and a patch's control points.
-    void upload_figure() {
-        const auto &surfaces = m_figure.surfaces;
-        size_t n = surfaces.size();
-        m_ranges.assign(RangeFields * n, 0.f);
-        for (size_t k = 0; k < n; ++k) {
-            const vecsurf::Surface &s = surfaces[k];
-            float *r = &m_ranges[RangeFields * k];
-            auto inside = [](double lo, double hi, float &flo, float &fhi) {
-                flo = (float) lo;
-                fhi = (float) hi;
-                if ((double) flo < lo) flo = std::nextafter(flo, fhi);
-                if ((double) fhi > hi) fhi = std::nextafter(fhi, flo);
-            };
-            inside(s.u_min, s.u_max, r[0], r[1]);
-            inside(s.v_min, s.v_max, r[2], r[3]);
-            r[4] = (float) s.u_min;
-            r[5] = (float) s.v_min;
-            r[6] = (float) (s.u_max - s.u_min);
-            r[7] = (float) (s.v_max - s.v_min);
-        }
-        m_is_patches = n > 0 && surfaces[0].is_patch;
-        if (m_is_patches) {
-            // The interaction evaluates every patch at the highest degree:
-            // degree elevation is exact, and one traced evaluation serves all
-            m_deg_u = m_deg_v = 1;
-            for (const auto &s : surfaces) {
-                m_deg_u = std::max(m_deg_u, s.patch.deg_u);
-                m_deg_v = std::max(m_deg_v, s.patch.deg_v);
-            }
-            size_t stride = 3 * (size_t) (m_deg_u + 1) * (m_deg_v + 1);
-            m_control.assign(stride * n, 0.0);
-            for (size_t k = 0; k < n; ++k) {
-                vecsurf::BezierPatch e = vecsurf::elevate(surfaces[k].patch, m_deg_u, m_deg_v);
-                std::copy(e.control.begin(), e.control.end(), m_control.begin() + stride * k);
-            }
-        }
-        m_ranges_buf = dr::load<FloatBuffer>(m_ranges.data(), m_ranges.size());
-        if (m_is_patches)
-            m_control_buf = dr::load<Float64Buffer>(m_control.data(), m_control.size());
     }
 
     double bbox_diagonal_estimate() const {
@@ -357,18 +303,6 @@ public:
     /// per surface of a figure (the cells surface_area() integrates and an area
     /// emitter samples).
     int AreaCellsPerSide() const { return m_figure.surfaces.size() > 1 ? 16 : 64; }
-
-    /// Does F_u x F_v vanish somewhere (poles, apices, collapsed patch edges)?
-    static bool find_singular(const vecsurf::Surface &s) {
-        const int G = s.is_patch ? 17 : 129;
-        for (int i = 0; i < G; ++i)
-            for (int j = 0; j < G; ++j) {
-                vecsurf::SurfacePoint p = s.eval(s.u_min + (s.u_max - s.u_min) * i / (G - 1),
-                                                 s.v_min + (s.v_max - s.v_min) * j / (G - 1));
-                if (vecsurf::is_singular(p.fu, p.fv)) return true;
-            }
-        return false;
-    }
 
     void traverse(TraversalCallback *cb) override {
         Base::traverse(cb);
@@ -414,7 +348,7 @@ public:
 
     Float surface_area() const override { return Float((ScalarFloat) m_surface_area); }
 
-    bool has_flipped_normals() const override { return m_flip_normals; }
+    bool has_flipped_normals() const override { return m_options.flip_normals; }
 
     //! @}
     // =============================================================
@@ -465,20 +399,21 @@ public:
         auto [cell, sx, cell_pmf] = m_area_distr.sample_reuse_pmf(sample.x(), active);
         UInt32 surface = cell / (C * C), rest = cell - surface * (C * C);
         UInt32 i = rest / C, j = rest - i * C;
-        Ranges R = ranges_of(surface, active);
+        Ranges R = m_interaction.ranges_of(surface, active);
         ScalarFloat inv_c = 1.f / (ScalarFloat) C;
         Float u = dr::clip(R.u_min + (Float(i) + dr::clip(sx, 0.f, 1.f)) * inv_c * R.su,
                            R.u_lo, R.u_hi),
               v = dr::clip(R.v_min + (Float(j) + sample.y()) * inv_c * R.sv, R.v_lo, R.v_hi);
-        WorldJets J = world_jets<1>(u, v, surface, active);
-        Vector3f N = normal_direction(u, v, surface, R, J, active);
+        const AffineTransform4f &M = m_to_world.value();
+        WorldJets J = m_interaction.template world_jets<1>(u, v, surface, M, active);
+        Vector3f N = m_interaction.normal_direction(u, v, surface, R, J, M, active);
 
         PositionSample3f ps = dr::zeros<PositionSample3f>();
         ps.p = J.p;
         ps.n = Normal3f(N * dr::rcp(dr::norm(N)));
-        if (m_flip_normals)
+        if (m_options.flip_normals)
             ps.n = -ps.n;
-        ps.uv = to_uv(u, v, surface, R);
+        ps.uv = m_interaction.to_uv(u, v, surface, R);
         ps.time = time;
         ps.pdf = area_density(cell_pmf, R, J.fu, J.fv);
         ps.delta = false;
@@ -489,9 +424,9 @@ public:
     Float pdf_position(const PositionSample3f &ps, Mask active) const override {
         MI_MASK_ARGUMENT(active);
         require_area_sampling();
-        ParameterPoint q = from_uv(ps.uv, active);
+        ParameterPoint q = m_interaction.from_uv(ps.uv, active);
         Float cell_pmf = m_area_distr.eval_pmf_normalized(cell_of(q), active);
-        WorldJets J = world_jets<1>(q.u, q.v, q.surface, active);
+        WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, m_to_world.value(), active);
         return dr::select(active, area_density(cell_pmf, q.R, J.fu, J.fv), 0.f);
     }
 
@@ -598,9 +533,10 @@ public:
         UInt32 surface;
         Float su, sv;
         m_encoding->decode(pi.prim_uv.x(), pi.prim_uv.y(), surface, su, sv);
-        Ranges R = ranges_of(surface, active);
-        SurfaceInteraction3f si = interaction_at(R.u_min + su * R.su, R.v_min + sv * R.sv,
-                                                 surface, ray_flags, active);
+        Ranges R = m_interaction.ranges_of(surface, active);
+        SurfaceInteraction3f si = m_interaction.at(R.u_min + su * R.su, R.v_min + sv * R.sv,
+                                                   surface, ray_flags, m_to_world.value(),
+                                                   m_options, this, active);
         si.t = dr::select(active, pi.t, dr::Infinity<Float>);
         return si;
     }
@@ -613,11 +549,12 @@ public:
         ScalarFloat n = (ScalarFloat) surface_count();
         Float x = dr::clip(uv.x(), 0.f, 1.f) * n;
         UInt32 surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
-        Ranges R = ranges_of(surface, active);
+        Ranges R = m_interaction.ranges_of(surface, active);
         Float u = R.u_min + (x - Float(surface)) * R.su,
               v = R.v_min + dr::clip(uv.y(), 0.f, 1.f) * R.sv;
         active &= dr::all((uv >= 0.f) && (uv <= 1.f));
-        SurfaceInteraction3f si = interaction_at(u, v, surface, ray_flags, active);
+        SurfaceInteraction3f si = m_interaction.at(u, v, surface, ray_flags, m_to_world.value(),
+                                                   m_options, this, active);
         si.t = dr::select(active, Float(0.f), dr::Infinity<Float>);
         PreliminaryIntersection3f pi = dr::zeros<PreliminaryIntersection3f>();
         pi.shape = this;
@@ -632,10 +569,10 @@ public:
     std::string figure_string() const {
         std::ostringstream oss;
         const auto &S = m_figure.surfaces;
-        if (m_is_patches) {
+        if (m_interaction.is_patches()) {
             oss << "  filename = \"" << m_figure.filename << "\"," << std::endl
-                << "  surfaces = " << S.size() << " Bezier patches (degree " << m_deg_u
-                << " x " << m_deg_v << " at most)," << std::endl;
+                << "  surfaces = " << S.size() << " Bezier patches (degree "
+                << m_interaction.degree_u() << " x " << m_interaction.degree_v() << " at most)," << std::endl;
             return oss.str();
         }
         if (S.size() > 1) oss << "  surfaces = " << S.size() << "," << std::endl;
@@ -718,206 +655,6 @@ public:
     MI_DECLARE_CLASS(VectorSurface)
 
 private:
-    // =============================================================
-    //! @{ \name The interaction at a parameter point
-    // =============================================================
-
-    using FloatBuffer = DynamicBuffer<Float>;
-    using UInt32Buffer = DynamicBuffer<UInt32>;
-    using Float64Buffer = DynamicBuffer<Float64>;
-
-    /// Floats per surface in m_ranges: u_lo, u_hi, v_lo, v_hi (floats inside
-    /// the ranges), u_min, v_min, u_max - u_min, v_max - v_min.
-    static constexpr size_t RangeFields = 8;
-
-    size_t surface_count() const { return m_figure.surfaces.size(); }
-
-    Ranges ranges_of(const UInt32 &surface, Mask active) const {
-        Ranges R;
-        Float *f[RangeFields] = { &R.u_lo, &R.u_hi, &R.v_lo, &R.v_hi,
-                                  &R.u_min, &R.v_min, &R.su, &R.sv };
-        for (size_t k = 0; k < RangeFields; ++k) {
-            if (surface_count() == 1)
-                *f[k] = m_ranges[k];
-            else
-                *f[k] = dr::gather<Float>(m_ranges_buf, surface * (uint32_t) RangeFields +
-                                                            (uint32_t) k, active);
-        }
-        return R;
-    }
-
-    /// Everything the ray flags ask for at (u, v) of `surface`; t is left to the caller.
-    SurfaceInteraction3f interaction_at(Float u, Float v, const UInt32 &surface,
-                                        uint32_t ray_flags, Mask active) const {
-        // Only what the flags ask for (uv always: pdf_position reads it);
-        // compute_all is for benchmarks that measure what this saves
-        bool need_dn = m_compute_all || has_flag(ray_flags, RayFlags::dNSdUV) ||
-                       has_flag(ray_flags, RayFlags::dNGdUV);
-        bool need_dp = need_dn || has_flag(ray_flags, RayFlags::dPdUV) ||
-                       has_flag(ray_flags, RayFlags::ShadingFrame);  // built from dp_du
-        Ranges R = ranges_of(surface, active);
-
-        // prim_uv travels in single precision: rounding may carry it past the
-        // end of a range (float(pi) > pi), where F_u x F_v can turn around
-        u = dr::clip(u, R.u_lo, R.u_hi);
-        v = dr::clip(v, R.v_lo, R.v_hi);
-        WorldJets J = need_dn ? world_jets<2>(u, v, surface, active)
-                              : world_jets<1>(u, v, surface, active);
-
-        Vector3f N = normal_direction(u, v, surface, R, J, active);
-        Float inv_len = dr::rcp(dr::norm(N));
-        Normal3f n(N * inv_len);
-        if (m_flip_normals)
-            n = -n;
-
-        // si.uv: (u, v) scaled to [0, 1]; a figure of N surfaces lays them side
-        // by side along u (surface k in [k/N, (k+1)/N]), so d/du_uv = N su d/du
-        ScalarFloat count = (ScalarFloat) surface_count();
-        Float su = R.su * count, sv = R.sv;
-
-        SurfaceInteraction3f si = dr::zeros<SurfaceInteraction3f>();
-        si.p = J.p;
-        si.n = n;
-        si.sh_frame.n = n;
-        si.uv = to_uv(u, v, surface, R);
-        if (need_dp) {
-            si.dp_du = J.fu * su;
-            si.dp_dv = J.fv * sv;
-        }
-        if (need_dn) {
-            // Weingarten: d(N/|N|) = (dN - n (n . dN)) / |N|, with dN from F_uu, F_uv, F_vv
-            Vector3f n_raw = N * inv_len;
-            Vector3f Nu = dr::cross(J.fuu, J.fv) + dr::cross(J.fu, J.fuv),
-                     Nv = dr::cross(J.fuv, J.fv) + dr::cross(J.fu, J.fvv);
-            Vector3f dn_du = (Nu - n_raw * dr::dot(n_raw, Nu)) * inv_len * su,
-                     dn_dv = (Nv - n_raw * dr::dot(n_raw, Nv)) * inv_len * sv;
-            ScalarFloat s = m_flip_normals ? -1.f : 1.f;
-            si.dn_du = dn_du * s;
-            si.dn_dv = dn_dv * s;
-        }
-        si.prim_index = surface;
-        si.shape = this;
-        si.instance = nullptr;
-        return si;
-    }
-
-    /// F and its derivatives in world space, on the variant's own types.
-    template <int Order>
-    WorldJets world_jets(const Float &u, const Float &v, const UInt32 &surface,
-                         Mask active) const {
-        using J = vecsurf::Jet<Float, Order, vecsurf::DrMath<Float>>;
-        J out[3];
-        if (m_is_patches) {
-            // Bernstein sums in double: near a collapsed edge F_v is a small
-            // difference of large terms
-            using J64 = vecsurf::Jet<Float64, Order, vecsurf::DrMath<Float64>>;
-            J64 o[3];
-            UInt32 base = surface * (uint32_t) (3 * (m_deg_u + 1) * (m_deg_v + 1));
-            auto P = [&](int k, int a) {
-                if (surface_count() == 1)
-                    return Float64(m_control[3 * k + a]);
-                return dr::gather<Float64>(m_control_buf, base + (uint32_t) (3 * k + a), active);
-            };
-            vecsurf::evaluate_bezier<Order, Float64>(m_deg_u, m_deg_v, P, Float64(u), Float64(v), o);
-            for (int a = 0; a < 3; ++a) {
-                out[a].v = Float(o[a].v);
-                out[a].du = Float(o[a].du);
-                out[a].dv = Float(o[a].dv);
-                if constexpr (Order == 2) {
-                    out[a].uu = Float(o[a].uu);
-                    out[a].uv = Float(o[a].uv);
-                    out[a].vv = Float(o[a].vv);
-                }
-            }
-        } else {
-            // Expression surfaces; a figure of several evaluates each and selects
-            for (size_t k = 0; k < surface_count(); ++k) {
-                const vecsurf::Program &program = m_figure.surfaces[k].program;
-                J o[3];
-                if constexpr (dr::is_jit_v<Float>) {
-                    std::vector<J> regs(program.size());
-                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o);
-                } else {
-                    if (surface_count() > 1 && surface != (uint32_t) k) continue;
-                    thread_local std::vector<J> regs;  // no allocation per interaction
-                    if (regs.size() < program.size()) regs.resize(program.size());
-                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o);
-                }
-                if (k == 0) {
-                    for (int a = 0; a < 3; ++a) out[a] = o[a];
-                    continue;
-                }
-                Mask here = surface == (uint32_t) k;
-                for (int a = 0; a < 3; ++a) {
-                    out[a].v = dr::select(here, o[a].v, out[a].v);
-                    out[a].du = dr::select(here, o[a].du, out[a].du);
-                    out[a].dv = dr::select(here, o[a].dv, out[a].dv);
-                    if constexpr (Order == 2) {
-                        out[a].uu = dr::select(here, o[a].uu, out[a].uu);
-                        out[a].uv = dr::select(here, o[a].uv, out[a].uv);
-                        out[a].vv = dr::select(here, o[a].vv, out[a].vv);
-                    }
-                }
-            }
-        }
-        const AffineTransform4f &M = m_to_world.value();
-        WorldJets w;
-        w.p = M * Point3f(out[0].v, out[1].v, out[2].v);
-        w.fu = M * Vector3f(out[0].du, out[1].du, out[2].du);
-        w.fv = M * Vector3f(out[0].dv, out[1].dv, out[2].dv);
-        if constexpr (Order == 2) {
-            w.fuu = M * Vector3f(out[0].uu, out[1].uu, out[2].uu);
-            w.fuv = M * Vector3f(out[0].uv, out[1].uv, out[2].uv);
-            w.fvv = M * Vector3f(out[0].vv, out[1].vv, out[2].vv);
-        }
-        return w;
-    }
-
-    /// (u, v) of `surface` mapped to the shape's uv: [0, 1]^2 for one surface; a
-    /// figure of N lays them side by side along u (surface k in [k/N, (k+1)/N]).
-    Point2f to_uv(const Float &u, const Float &v, const UInt32 &surface, const Ranges &R) const {
-        ScalarFloat count = (ScalarFloat) surface_count();
-        return Point2f((Float(surface) + (u - R.u_min) / R.su) / count, (v - R.v_min) / R.sv);
-    }
-
-    /// The inverse of to_uv, inside the parameter ranges.
-    ParameterPoint from_uv(const Point2f &uv, Mask active) const {
-        ScalarFloat n = (ScalarFloat) surface_count();
-        Float x = dr::clip(uv.x(), 0.f, 1.f) * n;
-        ParameterPoint q;
-        q.surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
-        q.R = ranges_of(q.surface, active);
-        q.u = dr::clip(q.R.u_min + (x - Float(q.surface)) * q.R.su, q.R.u_lo, q.R.u_hi);
-        q.v = dr::clip(q.R.v_min + dr::clip(uv.y(), 0.f, 1.f) * q.R.sv, q.R.v_lo, q.R.v_hi);
-        return q;
-    }
-
-    /// F_u x F_v (not normalized); where it vanishes (a pole, a collapsed patch
-    /// edge), the one a hair inside the parameter rectangle: the limit normal.
-    Vector3f normal_direction(const Float &u, const Float &v, const UInt32 &surface,
-                              const Ranges &R, const WorldJets &J, Mask active) const {
-        Vector3f N = dr::cross(J.fu, J.fv);
-        if (!m_has_singular)
-            return N;
-        Float a2 = dr::squared_norm(J.fu), b2 = dr::squared_norm(J.fv);
-        const ScalarFloat ratio2 = (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio),
-                          length2 = (ScalarFloat) (vecsurf::SingularLengthFloat *
-                                                   vecsurf::SingularLengthFloat);
-        Mask singular = dr::squared_norm(N) <= ratio2 * a2 * b2 ||
-                        dr::minimum(a2, b2) <= length2 * dr::maximum(a2, b2);
-        if constexpr (!dr::is_jit_v<Float>) {
-            if (dr::none(singular))
-                return N;  // one ray at a time: evaluate F again only at a pole
-        }
-        Float eps_u = (ScalarFloat) vecsurf::SingularNudge * R.su,
-              eps_v = (ScalarFloat) vecsurf::SingularNudge * R.sv;
-        Float cu = R.u_min + 0.5f * R.su, cv = R.v_min + 0.5f * R.sv;
-        Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
-              v2 = v + dr::select(v < cv, eps_v, -eps_v);
-        WorldJets K = world_jets<1>(u2, v2, surface, active);
-        return dr::select(singular, dr::cross(K.fu, K.fv), N);
-    }
-
     /// The source of gamma and min_distance, and the figure's world bounds (what
     /// the package's loader measures viewing distances to).
     std::string accuracy_string() const {
@@ -1017,16 +754,8 @@ private:
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;
     std::string m_accuracy_source;  ///< where gamma and min_distance came from
-    bool m_has_singular = false;
-    bool m_flip_normals = false;
-    // What the interaction reads, per surface (see upload_figure)
-    std::vector<float> m_ranges;
-    std::vector<double> m_control;   ///< patches elevated to (m_deg_u, m_deg_v)
-    FloatBuffer m_ranges_buf;
-    Float64Buffer m_control_buf;
-    bool m_is_patches = false;
-    int m_deg_u = 0, m_deg_v = 0;
-    bool m_compute_all = false;  ///< fill every field whatever the ray flags ask
+    FigureInteraction<Float, Spectrum> m_interaction;  ///< the interaction at (u, v)
+    typename FigureInteraction<Float, Spectrum>::Options m_options;
     bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)
 
     MI_TRAVERSE_CB(Base)
