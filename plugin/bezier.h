@@ -34,17 +34,20 @@ struct BezierPatch {
     size_t points() const { return (size_t) (deg_u + 1) * (deg_v + 1); }
 };
 
-/// B_i^n(t) and its first two derivatives, i = 0..n (1 <= n <= MaxBezierDegree),
-/// by the recurrence B_i^k = (1 - t) B_i^{k-1} + t B_{i-1}^{k-1}; the
-/// derivatives come from the bases of degree n - 1 and n - 2 met on the way:
-/// B' = n (B_{i-1}^{n-1} - B_i^{n-1}), B'' = n (n-1) (B_{i-2}^{n-2} - 2 B_{i-1}^{n-2} + B_i^{n-2}).
-template <typename T>
-void bernstein(int n, const T &t, T *b, T *d1, T *d2) {
+/// B_i^n(t) and its first (with Order 2: second) derivatives, i = 0..n
+/// (1 <= n <= MaxBezierDegree), by the recurrence B_i^k = (1 - t) B_i^{k-1} +
+/// t B_{i-1}^{k-1}; the derivatives come from the bases of degree n - 1 and
+/// n - 2 met on the way: B' = n (B_{i-1}^{n-1} - B_i^{n-1}),
+/// B'' = n (n-1) (B_{i-2}^{n-2} - 2 B_{i-1}^{n-2} + B_i^{n-2}).
+/// N > 0 fixes the degree at compile time (the loops unroll); N = 0 reads n.
+template <int Order, int N = 0, typename T>
+void bernstein(int n_, const T &t, T *b, T *d1, T *d2) {
+    const int n = N > 0 ? N : n_;
     T s = T(1.0) - t;
     T lower1[MaxBezierDegree + 1], lower2[MaxBezierDegree + 1];  // degrees n - 1, n - 2
     b[0] = T(1.0);
     for (int k = 1; k <= n + 1; ++k) {
-        if (k - 1 == n - 2)
+        if (Order == 2 && k - 1 == n - 2)
             for (int i = 0; i < k; ++i) lower2[i] = b[i];
         if (k - 1 == n - 1)
             for (int i = 0; i < k; ++i) lower1[i] = b[i];
@@ -58,10 +61,11 @@ void bernstein(int n, const T &t, T *b, T *d1, T *d2) {
     auto at = [](const T *x, int i, int deg) { return i >= 0 && i <= deg ? x[i] : T(0.0); };
     for (int i = 0; i <= n; ++i) {
         d1[i] = T((double) n) * (at(lower1, i - 1, n - 1) - at(lower1, i, n - 1));
-        d2[i] = n >= 2 ? T((double) (n * (n - 1))) *
-                             (at(lower2, i - 2, n - 2) - T(2.0) * at(lower2, i - 1, n - 2) +
-                              at(lower2, i, n - 2))
-                       : T(0.0);
+        if constexpr (Order == 2)
+            d2[i] = n >= 2 ? T((double) (n * (n - 1))) *
+                                 (at(lower2, i - 2, n - 2) - T(2.0) * at(lower2, i - 1, n - 2) +
+                                  at(lower2, i, n - 2))
+                           : T(0.0);
     }
 }
 
@@ -71,12 +75,13 @@ void bernstein(int n, const T &t, T *b, T *d1, T *d2) {
  * per-lane value gathered by the caller); `out` are Jet-like: v, du, dv
  * (uu, uv, vv).
  */
-template <int Order, typename T, typename Jet, typename Control>
-void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T &v, Jet out[3]) {
+template <int Order, int NU, int NV, typename T, typename Jet, typename Control>
+void evaluate_bezier_n(int deg_u_, int deg_v_, const Control &P, const T &u, const T &v, Jet out[3]) {
+    const int deg_u = NU > 0 ? NU : deg_u_, deg_v = NV > 0 ? NV : deg_v_;
     T bu[MaxBezierDegree + 1], du[MaxBezierDegree + 1], duu[MaxBezierDegree + 1];
     T bv[MaxBezierDegree + 1], dv[MaxBezierDegree + 1], dvv[MaxBezierDegree + 1];
-    bernstein(deg_u, u, bu, du, duu);
-    bernstein(deg_v, v, bv, dv, dvv);
+    bernstein<Order, NU>(deg_u, u, bu, du, duu);
+    bernstein<Order, NV>(deg_v, v, bv, dv, dvv);
     for (int a = 0; a < 3; ++a) {
         out[a].v = out[a].du = out[a].dv = T(0.0);
         if constexpr (Order == 2) out[a].uu = out[a].uv = out[a].vv = T(0.0);
@@ -105,6 +110,14 @@ void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T
             }
         }
     }
+}
+
+template <int Order, typename T, typename Jet, typename Control>
+void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T &v, Jet out[3]) {
+    if (deg_u == 3 && deg_v == 3)  // the bicubic patches of most files, unrolled
+        evaluate_bezier_n<Order, 3, 3>(deg_u, deg_v, P, u, v, out);
+    else
+        evaluate_bezier_n<Order, 0, 0>(deg_u, deg_v, P, u, v, out);
 }
 
 /// The same patch at degrees (m, n) >= its own, by degree elevation (exact):

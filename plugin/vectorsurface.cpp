@@ -483,15 +483,6 @@ public:
                 r.o = vecsurf::Vec3(in[0][i], in[1][i], in[2][i]);
                 r.d = vecsurf::Vec3(in[3][i], in[4][i], in[5][i]);
                 r.maxt = in[6][i];
-#if defined(VECSURF_DUMP)
-                {
-                    static std::mutex m;
-                    static FILE *f = fopen(getenv("VECSURF_DUMP"), "wb");
-                    float rec[8] = { in[0][i], in[1][i], in[2][i], in[3][i], in[4][i], in[5][i], in[6][i], (float) any_hit };
-                    std::lock_guard<std::mutex> g(m);
-                    fwrite(rec, sizeof(rec), 1, f);
-                }
-#endif
                 float uv[2];
                 if (trace(r, any_hit, out[0][i], uv)) {
                     found[i] = 1;
