@@ -10,8 +10,7 @@
 #include "area_sampling.h"
 #include "figure_interaction.h"
 #include "hit_encoding.h"
-#include "tree_builder.h"
-#include "tree_traversal.h"
+#include "tree_cache.h"
 #include "surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)
@@ -193,6 +192,7 @@ private:
     using WorldJets = typename FigureInteraction<Float, Spectrum>::WorldJets;
 
     size_t surface_count() const { return m_figure.surfaces.size(); }
+    const vecsurf::Tree &tree() const { return m_shared->tree; }
 
 public:
 
@@ -261,23 +261,31 @@ public:
     void build() {
         std::vector<vecsurf::Surface> &surfaces = m_figure.surfaces;
         for (auto &s : surfaces) set_to_world(s, m_to_world.scalar());
+        // The tree is built without to_world's translation (and shared), so
+        // everything it depends on is found on the surfaces placed that way
+        std::vector<vecsurf::Surface> moved = surfaces;
+        for (int a = 0; a < 3; ++a) m_offset[a] = surfaces[0].to_world[a][3];
+        for (auto &s : moved)
+            for (int a = 0; a < 3; ++a) s.to_world[a][3] = 0.0;
 
         vecsurf::TreeParameters params = m_params;
         try {
-            for (auto &s : surfaces) s.detect_wrap();
+            for (size_t k = 0; k < moved.size(); ++k) {
+                moved[k].detect_wrap();
+                surfaces[k].wrap_u = moved[k].wrap_u;
+                surfaces[k].wrap_v = moved[k].wrap_v;
+            }
             if (!m_explicit_min_distance) {
-                params.min_distance = bbox_diagonal_estimate();
+                params.min_distance = bbox_diagonal_estimate(moved);
                 params.default_sample_budget = DefaultSampleBudget;
             } else if (!m_accuracy_source.empty()) {
                 params.default_sample_budget = DefaultSampleBudget;  // derived, not asked for
             }
-            m_tree = vecsurf::TreeBuilder(surfaces, params).build();
+            m_shared = vecsurf::shared_tree(std::move(moved), params);
         } catch (const vecsurf::TreeError &e) {
             Throw("vectorsurface: %s", e.what());
         }
-        m_min_distance_used = m_tree.stats.min_distance;
-        m_iteration = std::make_unique<vecsurf::DomainIteration>(surfaces, m_tree);
-        m_traversal = std::make_unique<vecsurf::TreeTraversal>(m_tree, *m_iteration);
+        m_min_distance_used = tree().stats.min_distance;
         m_encoding = std::make_unique<vecsurf::HitEncoding>(surfaces.size());
         m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
         m_surface_area = m_area_cells.total;
@@ -286,9 +294,9 @@ public:
             build_area_sampling();
     }
 
-    double bbox_diagonal_estimate() const {
+    static double bbox_diagonal_estimate(const std::vector<vecsurf::Surface> &surfaces) {
         vecsurf::Vec3 lo, hi;
-        if (!vecsurf::figure_bounds(m_figure.surfaces, lo, hi))
+        if (!vecsurf::figure_bounds(surfaces, lo, hi))
             throw vecsurf::TreeError(
                 "the surface is not finite everywhere on its parameter ranges: an "
                 "expression is undefined there (sqrt or log of a negative value, "
@@ -339,7 +347,10 @@ public:
 
     /// The bounds of every domain's box grown by the margin and met with the
     /// bounds of its pieces: no root is accepted outside.
-    ScalarBoundingBox3f bbox() const override { return to_bbox(m_traversal->bounds()); }
+    ScalarBoundingBox3f bbox() const override {
+        const vecsurf::Box &b = m_shared->traversal->bounds();
+        return to_bbox({ b.lo + m_offset, b.hi + m_offset });
+    }
 
     /// One primitive: the shape walks its own tree (tree_traversal.h).
     ScalarBoundingBox3f bbox(ScalarIndex) const override { return bbox(); }
@@ -439,9 +450,11 @@ public:
 
     /// One ray through the whole tree: (valid, t, the encoded prim_uv).
     bool trace(const vecsurf::RayD &ray, bool any_hit, float &t, float uv[2]) const {
-        vecsurf::Hit h = m_traversal->intersect(ray, any_hit, m_traversal_only);
+        vecsurf::RayD r = ray;
+        r.o = r.o - m_offset;  // into the tree's frame
+        vecsurf::Hit h = m_shared->traversal->intersect(r, any_hit, m_traversal_only);
         if (!h.valid()) return false;
-        uint32_t surface = m_tree.domains[h.domain].surface;
+        uint32_t surface = tree().domains[h.domain].surface;
         const vecsurf::Surface &S = m_figure.surfaces[surface];
         t = (float) h.t;
         m_encoding->encode(surface, (h.u - S.u_min) / (S.u_max - S.u_min),
@@ -582,7 +595,7 @@ public:
     }
 
     std::string to_string() const override {
-        const auto &s = m_tree.stats;
+        const auto &s = tree().stats;
         std::ostringstream oss;
         oss << "VectorSurface[" << std::endl
             << figure_string()
@@ -612,13 +625,15 @@ public:
             << "  surface_leaves = " << s.surface_leaves << "," << std::endl
             << "  neighbor_leaves = " << s.neighbor_leaves << "," << std::endl
             << "  max_depth_leaves = " << s.max_depth_leaves << "," << std::endl
-            << "  domains = " << m_tree.domains.size() << "," << std::endl
+            << "  domains = " << tree().domains.size() << "," << std::endl
             << "  pieces = " << s.pieces << "," << std::endl
             << "  build_time = " << s.build_seconds << " s (step " << s.stage_seconds[0]
             << ", sampling " << s.stage_seconds[1] << ", extrema " << s.stage_seconds[2]
             << ", octree " << s.stage_seconds[3] << ", pieces " << s.stage_seconds[4]
             << ", neighbours " << s.stage_seconds[5] << ")," << std::endl
-            << "  tree_memory = " << s.memory_bytes << " bytes," << std::endl
+            << "  tree_memory = " << s.memory_bytes + m_shared->traversal->memory_bytes()
+            << " bytes (walk " << m_shared->traversal->memory_bytes() << ")," << std::endl
+            << "  tree_shared_by = " << m_shared.use_count() << "," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
             << "  area_sampling = "
             << (m_area_distr.empty() ? std::string("none (not an emitter)")
@@ -735,9 +750,10 @@ private:
 
     Figure m_figure;
     vecsurf::TreeParameters m_params;
-    vecsurf::Tree m_tree;
-    std::unique_ptr<vecsurf::DomainIteration> m_iteration;
-    std::unique_ptr<vecsurf::TreeTraversal> m_traversal;
+    /// The classification tree, shared by the shapes of the same definition
+    /// and settings; it stands at to_world less m_offset (its translation).
+    std::shared_ptr<const vecsurf::SharedTree> m_shared;
+    vecsurf::Vec3 m_offset;
     std::unique_ptr<vecsurf::HitEncoding> m_encoding;
     double m_surface_area = 0;
     vecsurf::AreaCells m_area_cells;
