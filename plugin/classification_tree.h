@@ -88,6 +88,8 @@ struct Node {
 /// One connected piece of the surface inside a leaf: a parameter rectangle
 /// (unwrapped, so it may cross a seam), its linearization at the centre,
 /// and conservative bounds used to reject rays before iterating.
+constexpr uint8_t NoPole = 255;
+
 struct Piece {
     uint32_t surface;           ///< which surface of the figure
     double u0, u1, v0, v1;      ///< parameter rectangle of the piece
@@ -97,6 +99,7 @@ struct Piece {
     Vec3f n0;                   ///< mean unit normal (zero if undefined)
     float sin_spread;           ///< sine of the widest angle between a normal and n0
     bool singular;              ///< holds samples where F_u x F_v = 0 (a pole, an apex)
+    uint8_t pole;               ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
     float kappa;                ///< rough bound on its curvature: normal turn / half size
     float h0, h1;               ///< n0 . F over the piece, padded
     Boxf aabb;                  ///< bounds of the piece, padded

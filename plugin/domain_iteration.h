@@ -119,6 +119,7 @@ template <typename T, typename F> VECSURF_INLINE Vec3T<T> lanes_from3(const F &f
 /// What the iteration reads of a piece (classification_tree.h), one per lane.
 template <typename T> struct PieceT {
     uint32_t surface;            ///< the same in every lane
+    uint8_t pole;                ///< likewise (Piece::pole)
     T u0, u1, v0, v1, cu, cv;
     Vec3T<T> pc, fu, fv, fuu, fuv, fvv, n0;
     T sin_spread, kappa, h0, h1;
@@ -128,6 +129,7 @@ template <typename T> struct PieceT {
     /// Lane k holds *p[k] (all of one surface).
     explicit PieceT(const Piece *const *p) {
         surface = p[0]->surface;
+        pole = p[0]->pole;
         auto f = [&](double Piece::*m) { return lanes_from<T>([&](size_t k) { return p[k]->*m; }); };
         auto g = [&](float Piece::*m) { return lanes_from<T>([&](size_t k) { return (double) (p[k]->*m); }); };
         u0 = f(&Piece::u0); u1 = f(&Piece::u1); v0 = f(&Piece::v0); v1 = f(&Piece::v1);
@@ -144,6 +146,75 @@ template <typename T> struct PieceT {
         singular = lanes_from<T>([&](size_t k) { return p[k]->singular ? 1.0 : 0.0; }) != 0.0;
         aabb.lo = lanes_from3<T>([&](size_t k) { return Box(p[k]->aabb).lo; });
         aabb.hi = lanes_from3<T>([&](size_t k) { return Box(p[k]->aabb).hi; });
+    }
+};
+
+/**
+ * The coordinates Newton runs in on a piece: (u, v) themselves, or, on a
+ * piece that reaches an edge collapsed to a point P (a pole, an apex, a
+ * patch's degenerate row), Cartesian coordinates about P: (x, y) = rho (cos
+ * phi, sin phi), rho the distance from the edge in the parameter that leaves
+ * it, phi the other parameter scaled to the angle it sweeps around P and
+ * measured from the piece's centre. A straight line of P's tangent plane
+ * through P is a curve in (u, v) that turns back at the edge, where Newton's
+ * steps cannot follow it; in (x, y) it is nearly straight.
+ */
+template <typename T> struct Chart {
+    using Math = typename LaneMathOf<T>::type;
+    bool polar = false;
+    T ulo, uhi, vlo, vhi;            ///< (u, v) charts: the range of the iteration
+    // Polar charts: radial parameter = edge + sign rho, angle phi = scale (a - a0) - phi_c
+    bool radial_is_v = true, wraps = false;
+    double edge = 0, sign = 1, a0 = 0, scale = 1, phi_c = 0, rho_max = 0, a_lo = 0, a_hi = 0;
+
+    VECSURF_INLINE void to_param(const T &x, const T &y, T &u, T &v) const {
+        if (!polar) { u = x; v = y; return; }
+        T rho = lane_sqrt(x * x + y * y), a = a0 + (phi_c + Math::atan2(y, x)) * (1.0 / scale),
+          r = edge + sign * rho;
+        u = radial_is_v ? a : r;
+        v = radial_is_v ? r : a;
+    }
+    VECSURF_INLINE void from_param(const T &u, const T &v, T &x, T &y) const {
+        if (!polar) { x = u; y = v; return; }
+        const T &a = radial_is_v ? u : v, &r = radial_is_v ? v : u;
+        T rho = sign * (r - edge), phi = scale * (a - a0) - phi_c, sn, cs;
+        Math::sincos(phi, sn, cs);
+        x = rho * cs;
+        y = rho * sn;
+    }
+    /// F_x, F_y from F_u, F_v at (x, y).
+    VECSURF_INLINE void tangents(const T &x, const T &y, const Vec3T<T> &fu, const Vec3T<T> &fv,
+                                 Vec3T<T> &fx, Vec3T<T> &fy) const {
+        if (!polar) { fx = fu; fy = fv; return; }
+        const Vec3T<T> &fa = radial_is_v ? fu : fv, &fr = radial_is_v ? fv : fu;
+        T rho2 = x * x + y * y, rho = lane_sqrt(rho2);
+        // At P itself the directions are those a hair away along phi = phi_c
+        LaneMask<T> at_pole = !(rho > 0.0);
+        T ix = select(at_pole, T(1.0), x / rho), iy = select(at_pole, T(0.0), y / rho);
+        T inv = select(at_pole, T(0.0), 1.0 / (rho * scale));
+        fx = fr * (sign * ix) - fa * (iy * inv);
+        fy = fr * (sign * iy) + fa * (ix * inv);
+    }
+    /// (x, y) into the range of the iteration.
+    VECSURF_INLINE void clamp(T &x, T &y) const {
+        if (!polar) {
+            x = select(x < ulo, ulo, select(x > uhi, uhi, x));
+            y = select(y < vlo, vlo, select(y > vhi, vhi, y));
+            return;
+        }
+        T rho = lane_sqrt(x * x + y * y);
+        T k = select(rho > rho_max, rho_max / rho, T(1.0));
+        x = x * k;
+        y = y * k;
+        if (wraps) return;
+        T phi = phi_c + Math::atan2(y, x), lo = scale * (a_lo - a0), hi = scale * (a_hi - a0);
+        LaneMask<T> out = phi < lo || phi > hi;
+        if (lanes_none(out)) return;
+        T sn, cs;
+        Math::sincos(select(phi < lo, lo, hi) - phi_c, sn, cs);
+        T r = rho * k;
+        x = select(out, r * cs, x);
+        y = select(out, r * sn, y);
     }
 };
 
@@ -371,6 +442,37 @@ private:
                p.y <= b.hi.y + grow && p.z >= b.lo.z - grow && p.z <= b.hi.z + grow;
     }
 
+    /// The chart of piece pc: the iteration may leave its rectangle by half its
+    /// size (within the ranges of a parameter that does not wrap); around a
+    /// collapsed edge it may go all around the point.
+    template <typename T>
+    static Chart<T> chart_of(const PieceT<T> &pc, const Surface &S, bool polar) {
+        Chart<T> c;
+        T su = 0.5 * (pc.u1 - pc.u0), sv = 0.5 * (pc.v1 - pc.v0);
+        c.ulo = pc.u0 - su; c.uhi = pc.u1 + su; c.vlo = pc.v0 - sv; c.vhi = pc.v1 + sv;
+        if (!S.wrap_u) { c.ulo = clamp(c.ulo, T(S.u_min), T(S.u_max)); c.uhi = clamp(c.uhi, T(S.u_min), T(S.u_max)); }
+        if (!S.wrap_v) { c.vlo = clamp(c.vlo, T(S.v_min), T(S.v_max)); c.vhi = clamp(c.vhi, T(S.v_min), T(S.v_max)); }
+        if (!polar) return c;
+        const int k = pc.pole;
+        c.polar = true;
+        c.radial_is_v = k >= Surface::VMin;
+        const double ends[4] = { S.u_min, S.u_max, S.v_min, S.v_max };
+        c.edge = ends[k];
+        c.sign = k % 2 == 0 ? 1.0 : -1.0;
+        c.a_lo = c.radial_is_v ? S.u_min : S.v_min;
+        c.a_hi = c.radial_is_v ? S.u_max : S.v_max;
+        c.wraps = c.radial_is_v ? S.wrap_u : S.wrap_v;
+        c.a0 = c.a_lo;
+        c.scale = S.sweep[k] / (c.a_hi - c.a_lo);
+        double centre = dr::slice(c.radial_is_v ? pc.cu : pc.cv, 0);
+        c.phi_c = c.scale * (centre - c.a0);
+        // The far side of the rectangle grown by half, within the range
+        double far = c.radial_is_v ? (k == Surface::VMin ? dr::slice(c.vhi, 0) : dr::slice(c.vlo, 0))
+                                   : (k == Surface::UMin ? dr::slice(c.uhi, 0) : dr::slice(c.ulo, 0));
+        c.rho_max = c.sign * (far - c.edge);
+        return c;
+    }
+
     /// Newton from one seed, on the lanes set in `live`; writes `out` where it
     /// hits. `patience`: how many steps in a row may fail to lower the
     /// residual. `unique`: the ray crosses the piece at most once, so a root
@@ -379,17 +481,43 @@ private:
     Outcome<T> newton(const PreparedRay<T> &pr, const PieceT<T> &pc, std::pair<T, T> uv0,
                       const BoxT<T> &box, HitT<T> &out, LaneMask<T> live, const T &patience,
                       LaneMask<T> unique = false) const {
+        const Surface &S = m_s[pc.surface];
+        Outcome<T> st = run(pr, pc, chart_of(pc, S, false), uv0, box, out, live, patience, unique);
+        if (pc.pole == NoPole) return st;
+        /* On a piece that reaches a collapsed edge, a run that found nothing may
+           have been stopped by the edge itself, the root lying across the
+           point: the same seed again, in Cartesian coordinates about it */
+        LaneMask<T> again = live && !st.hit && !st.elsewhere;
+        if (lanes_none(again)) return st;
+        HitT<T> across = out;
+        Outcome<T> polar = run(pr, pc, chart_of(pc, S, true), uv0, box, across, again, patience,
+                               unique);
+        /* ... and polished in (u, v) from where it ended: only that root counts
+           (at an apex the polar chart is not smooth, and its linearization
+           cannot be trusted) */
+        LaneMask<T> polish = again && polar.hit;
+        if (lanes_none(polish)) return st;
+        Outcome<T> fine = run(pr, pc, chart_of(pc, S, false),
+                              { across.u_unwrapped, across.v_unwrapped }, box, out, polish,
+                              patience, unique);
+        st.hit = select(polish, fine.hit, st.hit);
+        st.elsewhere = select(polish, fine.elsewhere, st.elsewhere);
+        st.settled = select(polish, fine.settled, st.settled);
+        return st;
+    }
+
+    /// One run of Newton's method in `chart`.
+    template <typename T>
+    Outcome<T> run(const PreparedRay<T> &pr, const PieceT<T> &pc, const Chart<T> &chart,
+                   std::pair<T, T> uv0, const BoxT<T> &box, HitT<T> &out, LaneMask<T> live,
+                   const T &patience, LaneMask<T> unique) const {
         const RayT<T> &r = pr.ray;
         using M = LaneMask<T>;
         VECSURF_COUNT_LANES(newton, live);
         VECSURF_COUNT(newton_groups);
         const Surface &S = m_s[pc.surface];
-        auto [u, v] = uv0;
-        // The iteration may leave the piece's rectangle by half its size
-        T su = 0.5 * (pc.u1 - pc.u0), sv = 0.5 * (pc.v1 - pc.v0);
-        T ulo = pc.u0 - su, uhi = pc.u1 + su, vlo = pc.v0 - sv, vhi = pc.v1 + sv;
-        if (!S.wrap_u) { ulo = clamp(ulo, T(S.u_min), T(S.u_max)); uhi = clamp(uhi, T(S.u_min), T(S.u_max)); }
-        if (!S.wrap_v) { vlo = clamp(vlo, T(S.v_min), T(S.v_max)); vhi = clamp(vhi, T(S.v_min), T(S.v_max)); }
+        T u = uv0.first, v = uv0.second, x, y;
+        chart.from_param(u, v, x, y);
 
         const double quadratic = 1e-5 * m_tree.scale;
         SurfacePointT<T> sp;
@@ -400,7 +528,10 @@ private:
             VECSURF_COUNT_LANES(evals, !done);
             VECSURF_COUNT(eval_groups);
             M act = !done;
+            chart.to_param(x, y, u, v);
             SurfacePointT<T> e = S.eval(u, v);
+            Vec3T<T> fx, fy;
+            chart.tangents(x, y, e.fu, e.fv, fx, fy);
             sp.p = select(act, e.p, sp.p);
             sp.fu = select(act, e.fu, sp.fu);
             sp.fv = select(act, e.fv, sp.fv);
@@ -415,24 +546,27 @@ private:
             g_best = select(act && better, gn, g_best);
             worse = select(act && !better, worse + 1.0, select(act, T(0.0), worse));
             done = done || (act && !better && worse >= patience);
-            T j11 = dot(pr.e1, e.fu), j12 = dot(pr.e1, e.fv), j21 = dot(pr.e2, e.fu),
-              j22 = dot(pr.e2, e.fv);
+            T j11 = dot(pr.e1, fx), j12 = dot(pr.e1, fy), j21 = dot(pr.e2, fx),
+              j22 = dot(pr.e2, fy);
             T det = j11 * j22 - j12 * j21;
             done = done || !(lane_abs(det) > 0.0);
             act = !done;
             if (lanes_none(act)) break;
             T inv_det = 1.0 / det;
-            T du = (j12 * g2 - j22 * g1) * inv_det, dv = (j21 * g1 - j11 * g2) * inv_det;
-            T step = lane_abs(du) * norm(e.fu) + lane_abs(dv) * norm(e.fv);
-            T nu = clamp(u + du, ulo, uhi), nv = clamp(v + dv, vlo, vhi);
-            M free = nu == u + du && nv == v + dv;
+            T dx = (j12 * g2 - j22 * g1) * inv_det, dy = (j21 * g1 - j11 * g2) * inv_det;
+            T step = lane_abs(dx) * norm(fx) + lane_abs(dy) * norm(fy);
+            T nx = x + dx, ny = y + dy;
+            chart.clamp(nx, ny);
+            M free = nx == x + dx && ny == y + dy;
             M conv = act && step <= quadratic && free;
             if (lanes_any(conv)) {
                 // In Newton's quadratic regime the error after this step is
                 // about step^2 / scale: take it, and F by its linearization
+                T nu, nv;
+                chart.to_param(nx, ny, nu, nv);
                 ue = select(conv, nu, ue);
                 ve = select(conv, nv, ve);
-                sp.p = select(conv, e.p + e.fu * du + e.fv * dv, sp.p);
+                sp.p = select(conv, e.p + fx * dx + fy * dy, sp.p);
                 converged = converged || conv;
                 done = done || conv;
                 act = !done;
@@ -445,7 +579,7 @@ private:
                    origin (a ray spawned from the surface), beyond maxt, or
                    outside the domain needs no more steps. */
                 T err = 16.0 * pc.kappa * step * step + 1e-7 * m_tree.scale;
-                Vec3T<T> p1 = e.p + e.fu * du + e.fv * dv;
+                Vec3T<T> p1 = e.p + fx * dx + fy * dy;
                 T t1 = dot(p1 - r.o, r.d) * pr.inv_dd, tol = err / pr.len_d;
                 M sure = predict && err < 0.5 * step, off_ray = t1 < -tol || t1 > r.maxt + tol;
                 M away = sure && (off_ray || !contains(box, p1, err));
@@ -455,11 +589,11 @@ private:
                 done = done || away;
                 act = !done;
             }
-            done = done || (act && nu == u && nv == v);  // pinned at the border, no progress
+            done = done || (act && nx == x && ny == y);  // pinned at the border, no progress
             act = !done;
-            u = select(act, nu, u);
-            v = select(act, nv, v);
-            M blown = act && !(lane_isfinite(u) && lane_isfinite(v));
+            x = select(act, nx, x);
+            y = select(act, ny, y);
+            M blown = act && !(lane_isfinite(x) && lane_isfinite(y));
             diverged = diverged || blown;
             done = done || blown;
         }

@@ -133,6 +133,13 @@ public:
         pc.v1 = S.v_min + gr.dv * (l1 + 1);
         if (!S.wrap_u) { pc.u0 = std::max(pc.u0, S.u_min); pc.u1 = std::min(pc.u1, S.u_max); }
         if (!S.wrap_v) { pc.v0 = std::max(pc.v0, S.v_min); pc.v1 = std::min(pc.v1, S.v_max); }
+        // Around an edge collapsed to a point the iteration works in polar
+        // coordinates about it (DomainIteration::PolarChart)
+        pc.pole = NoPole;
+        const bool reaches[4] = { pc.u0 <= S.u_min, pc.u1 >= S.u_max, pc.v0 <= S.v_min,
+                                  pc.v1 >= S.v_max };
+        for (int k = 0; k < 4 && pc.pole == NoPole; ++k)
+            if (S.collapsed[k] && reaches[k]) pc.pole = (uint8_t) k;
         pc.cu = 0.5 * (pc.u0 + pc.u1);
         pc.cv = 0.5 * (pc.v0 + pc.v1);
 

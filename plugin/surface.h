@@ -113,6 +113,13 @@ struct Surface {
     double u_min = 0, u_max = 1, v_min = 0, v_max = 1;
     double to_world[3][4] = { { 1, 0, 0, 0 }, { 0, 1, 0, 0 }, { 0, 0, 1, 0 } };
     bool wrap_u = false, wrap_v = false;  ///< F(u_min, v) == F(u_max, v), ...
+    /// Edges collapsed to one point (a pole, an apex, a patch's degenerate
+    /// row), numbered as Edge; and the angle the other parameter sweeps there
+    /// (about its tangent plane: 2 pi at a sphere's pole, pi/2 at a patch's
+    /// quarter of a lid)
+    bool collapsed[4] = { false, false, false, false };
+    double sweep[4] = { 0, 0, 0, 0 };
+    enum Edge { UMin = 0, UMax = 1, VMin = 2, VMax = 3 };
 
     using ScalarJet = Jet<double, 1, ScalarMath>;
     using ScalarJet2 = Jet<double, 2, ScalarMath>;
@@ -205,28 +212,45 @@ struct Surface {
     }
 
     /// Decide whether the ends of each parameter range map to the same points
-    /// (then that parameter wraps around: no seam in the tree or the mesh).
-    void detect_wrap() {
+    /// (then that parameter wraps around: no seam in the tree or the mesh),
+    /// and which edges collapse to one point (and the angle swept there).
+    void detect_edges() {
         wrap_u = wrap_v = false;  // evaluate the true ends
         const int n = 33;
-        double gap_u = 0, gap_v = 0;
+        double gap_u = 0, gap_v = 0, spread[4] = { 0, 0, 0, 0 };
         Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
+        SurfacePoint first[4], last[4];
         for (int i = 0; i < n; ++i) {
             double t = (double) i / (n - 1);
             double u = u_min + t * (u_max - u_min), v = v_min + t * (v_max - v_min);
-            Vec3 a = eval(u_min, v).p, b = eval(u_max, v).p;
-            Vec3 c = eval(u, v_min).p, d = eval(u, v_max).p;
-            gap_u = std::max(gap_u, norm(a - b));
-            gap_v = std::max(gap_v, norm(c - d));
-            for (const Vec3 &p : { a, b, c, d })
-                for (int k = 0; k < 3; ++k) {
-                    lo[k] = std::min(lo[k], p[k]);
-                    hi[k] = std::max(hi[k], p[k]);
+            SurfacePoint e[4] = { eval(u_min, v), eval(u_max, v), eval(u, v_min), eval(u, v_max) };
+            gap_u = std::max(gap_u, norm(e[0].p - e[1].p));
+            gap_v = std::max(gap_v, norm(e[2].p - e[3].p));
+            for (int k = 0; k < 4; ++k) {
+                if (i == 0) first[k] = e[k];
+                else {
+                    spread[k] = std::max(spread[k], norm(e[k].p - first[k].p));
+                    // The angle between successive directions in which the
+                    // surface leaves the edge (F_u at a u edge, F_v at a v edge)
+                    const Vec3 &a = k < 2 ? last[k].fu : last[k].fv,
+                               &b = k < 2 ? e[k].fu : e[k].fv;
+                    double c = dot(a, b) / (norm(a) * norm(b));
+                    sweep[k] += std::acos(std::max(-1.0, std::min(1.0, c)));
                 }
+                last[k] = e[k];
+                for (int c = 0; c < 3; ++c) {
+                    lo[c] = std::min(lo[c], e[k].p[c]);
+                    hi[c] = std::max(hi[c], e[k].p[c]);
+                }
+            }
         }
         double diag = norm(hi - lo);
         wrap_u = gap_u <= 1e-9 * diag;
         wrap_v = gap_v <= 1e-9 * diag;
+        for (int k = 0; k < 4; ++k) {
+            collapsed[k] = spread[k] <= 1e-9 * diag && std::isfinite(sweep[k]) && sweep[k] > 0;
+            if (!collapsed[k]) sweep[k] = 0;
+        }
     }
 
     /// Bounds of F on a G x G grid over the ranges; false if F is not finite

@@ -75,7 +75,7 @@ public:
         Figure fig = read_figure(props, "vectormesh");
         for (auto &s : fig.surfaces) {
             set_to_world(s, m_to_world.scalar());
-            s.detect_wrap();
+            s.detect_edges();
         }
         // vectorsurface's tree parameters: accepted, so that a scene can swap types
         for (const char *name : { "gamma", "min_distance", "max_depth", "neighbors", "split",

@@ -271,9 +271,11 @@ public:
         vecsurf::TreeParameters params = m_params;
         try {
             for (size_t k = 0; k < moved.size(); ++k) {
-                moved[k].detect_wrap();
+                moved[k].detect_edges();
                 surfaces[k].wrap_u = moved[k].wrap_u;
                 surfaces[k].wrap_v = moved[k].wrap_v;
+                std::copy(moved[k].collapsed, moved[k].collapsed + 4, surfaces[k].collapsed);
+                std::copy(moved[k].sweep, moved[k].sweep + 4, surfaces[k].sweep);
             }
             if (!m_explicit_min_distance) {
                 params.min_distance = bbox_diagonal_estimate(moved);

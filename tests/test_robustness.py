@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import mitsuba as mi
 
-from conftest import SPHERE, TORUS, angle_between, load_in_subprocess, random_rays, trace
+from conftest import (SPHERE, TORUS, angle_between, load_in_subprocess, random_rays,
+                      sphere_hits, trace)
 
 BOUNDARY = 1e-5  # hit/miss decided right for rays passing farther than this
 
@@ -87,6 +88,92 @@ def test_rays_through_and_next_to_the_poles(variant_llvm):
     o32 = o.astype(np.float32).astype(np.float64)
     t_true = 3 - np.sqrt(1 - o32[:, 0] ** 2 - o32[:, 1] ** 2)
     assert np.abs(t - t_true).max() <= 1e-5
+
+
+# The sphere of the speed issue's report: v is the polar angle, poles at v = 0, pi
+POLAR_SPHERE = {"type": "vectorsurface", "x": "sin(v)*cos(u)", "y": "sin(v)*sin(u)",
+                "z": "cos(v)", "u_max": "2*pi", "v_max": "pi"}
+
+
+def shallow_rays_at(point, normal, elevations, n, rng, miss=1e-6):
+    """Rays from 4 away aimed within `miss` of `point` (in its tangent plane),
+    at the given angles below that plane (so they enter about there)."""
+    normal = np.asarray(normal, float)
+    a = np.cross(normal, [1.0, 0.3, 0.2])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    az = rng.uniform(0, 2 * np.pi, n)
+    el = rng.choice(elevations, n)
+    d = (np.cos(el)[:, None] * (np.cos(az)[:, None] * a + np.sin(az)[:, None] * b)
+         - np.sin(el)[:, None] * normal)
+    aim = np.asarray(point, float) + miss * (rng.uniform(-1, 1, (n, 1)) * a +
+                                             rng.uniform(-1, 1, (n, 1)) * b)
+    return (aim - 4 * d).astype(np.float32), d.astype(np.float32), el
+
+
+def test_nearest_root_at_poles_apices_and_collapsed_edges(variant_llvm):
+    """A shallow ray that enters the surface at a pole, an apex or a patch's
+    collapsed edge gets that entry, not the exit after it: the iteration runs
+    in Cartesian coordinates about such a point (DomainIteration's Chart),
+    where in (u, v) it could not cross it. The ray of the report first, then
+    rays aimed within 1e-6 of the point at 1e-3 rad to 4 degrees below its
+    tangent plane: t of the first crossing within 1e-5 (relative)."""
+    rng = np.random.default_rng(41)
+    scene = mi.load_dict({"type": "scene", "s": POLAR_SPHERE})
+    o = np.array([[-3.988828381535915, 0.1859804622191248, 1.233772402372999]], np.float32)
+    d = np.array([[0.9972073957555802, -0.04649530990746655, -0.05844310059350572]], np.float32)
+    valid, t, _, _, _ = trace(scene, o, d)
+    assert valid[0] and abs(t[0] - 4.0) <= 1e-5 * 4, f"the reported ray got t = {t[0]}"
+
+    elevations = np.radians([0.0573, 0.4, 1.0, 2.0, 3.5, 4.0])  # 0.0573 deg = 1e-3 rad
+    for pole in ([0, 0, 1], [0, 0, -1]):
+        o, d, el = shallow_rays_at(pole, pole, elevations, 600, rng)
+        hit, t_true, n_true = sphere_hits(o, d)
+        valid, t, nrm, _, _ = trace(scene, o, d)
+        # (rounding the ray to floats may leave a 1e-3-rad ray only grazing)
+        deep = hit & (np.abs(np.sum(d.astype(np.float64) * n_true, 1)) >= 1e-3)
+        assert deep.sum() > 450 and valid[deep].all()
+        # The exit lies a chord 2 sin(angle) further: never near it
+        chord = 2 * np.abs(np.sum(d.astype(np.float64) * n_true, 1))
+        wrong = deep & (np.abs(t - t_true) > 0.05 * chord)
+        assert not wrong.any(), f"{np.count_nonzero(wrong)} of {deep.sum()} rays at the pole " \
+                                f"{pole} got another root"
+        # ... and t to 1e-5 where the crossing is at least 0.4 degrees deep
+        # (at 1e-3 rad, float rounding of the ray alone moves t by 1e-5)
+        err = np.abs(t - t_true) / t_true
+        assert err[deep & (el >= np.radians(0.39))].max() <= 1e-5
+        assert np.isfinite(nrm[valid]).all()
+
+    # A cone's apex: (v cos u, v sin u, 1 - v) enters at the apex from above
+    cone = {"type": "vectorsurface", "x": "v*cos(u)", "y": "v*sin(u)", "z": "1 - v",
+            "u_max": "2*pi", "v_max": 1.0}
+    scene = mi.load_dict({"type": "scene", "s": cone})
+    # the apex has no tangent plane: rays 5 to 35 degrees steeper than the
+    # cone's wall (45 degrees) enter at the apex
+    o, d, _ = shallow_rays_at([0, 0, 1], [0, 0, 1], np.radians([50, 60, 80]), 400, rng)
+    valid, t, _, p, _ = trace(scene, o, d)
+    oo, dd = o.astype(np.float64), d.astype(np.float64)
+    # the first crossing of the (infinite) cone x^2 + y^2 = (1 - z)^2 below the apex
+    A = dd[:, 0] ** 2 + dd[:, 1] ** 2 - dd[:, 2] ** 2
+    B = 2 * (oo[:, 0] * dd[:, 0] + oo[:, 1] * dd[:, 1] + (1 - oo[:, 2]) * dd[:, 2])
+    C = oo[:, 0] ** 2 + oo[:, 1] ** 2 - (1 - oo[:, 2]) ** 2
+    root = np.sqrt(np.maximum(B * B - 4 * A * C, 0))  # 0: through the apex itself
+    roots = np.sort(np.stack([(-B - root) / (2 * A), (-B + root) / (2 * A)], 1), 1)
+    z = oo[:, 2:3] + roots * dd[:, 2:3]
+    first = np.where((roots > 0) & (z <= 1 + 1e-9), roots, np.inf).min(1)
+    assert valid.all()
+    assert (np.abs(t - first) / first).max() <= 1e-5
+
+    # Newell's teapot: its lid's top is four patches meeting at one point
+    from vecsurf import teapot_path
+    scene = mi.load_dict({"type": "scene", "s": {"type": "vectorsurface", "filename": teapot_path()}})
+    top = [0.0, 0.0, 3.15]
+    o, d, el = shallow_rays_at(top, [0, 0, 1], np.radians([1.0, 2.0, 4.0]), 400, rng)
+    valid, t, _, p, _ = trace(scene, o, d)
+    dist = np.linalg.norm(top - o.astype(np.float64), axis=1)
+    assert valid.all()
+    # the lid is flat to first order there: the entry lies within 1e-5 of the aim
+    assert (np.abs(t - dist) / dist).max() <= 1e-4
 
 
 def test_cone_apex(variant_llvm):
