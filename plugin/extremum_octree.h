@@ -131,9 +131,20 @@ public:
         return false;
     }
 
-    /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test),
-    /// for each surface of its L_surf: at most one extremum per axis for each.
-    bool wants_split(const uint32_t *idx, size_t count) const {
+    /// The normal criterion speeds the iteration up (a ray steeper than a
+    /// piece's cone crosses it once) and keeps its pieces small enough for
+    /// the seeds. In a domain below this many margins (L_min gamma, the
+    /// sampling's resolution) few rays arrive, and there it would multiply
+    /// the tree (at the teapot's rim, handle and spout: 43 000 domains
+    /// against 8 400); it always applies in the first levels, whatever the
+    /// margin (a coarse gamma).
+    static constexpr double NormalSplitFloor = 16;
+    static constexpr int NormalSplitLevels = 4;
+
+    /// D = p_x OR p_y OR p_z (and, with ExtremaNormals, a normal cone test on
+    /// a domain of this size), for each surface of its L_surf: at most one
+    /// extremum per axis for each.
+    bool wants_split(const uint32_t *idx, size_t count, double size) const {
         bool seen[3] = { false, false, false };
         uint32_t first[3] = { 0, 0, 0 };
         uint64_t surface_end = 0;  // samples come sorted, so by surface
@@ -152,7 +163,7 @@ public:
                 else if (lab != first[a]) return true;  // N_a > 1, so p_a = 1
             }
         }
-        if (m_p.split == SplitCriterion::ExtremaNormals) {
+        if (m_p.split == SplitCriterion::ExtremaNormals && size > m_normal_floor) {
             // The cone of each surface's normals: where two patches meet at an
             // angle (a handle on a body) the cones differ, but each piece is
             // still crossed once
@@ -178,6 +189,8 @@ public:
                 hi[a] = std::max(hi[a], (double) m_g.positions()[3 * i + a]);
             }
         double size = std::max({ hi.x - lo.x, hi.y - lo.y, hi.z - lo.z });
+        m_normal_floor = std::min(NormalSplitFloor * m_tree.margin,
+                                  std::ldexp(size, -NormalSplitLevels));
         if (!(size > 0) || !std::isfinite(size))
             throw TreeError("the bounding box of the surface is degenerate or infinite");
         // The root is the bounding box, padded by the sampling margin and a little
@@ -216,7 +229,7 @@ public:
                     Task &task = level[k];
                     size_t count = task.end - task.begin;
                     int depth = m_tree.nodes[task.node].depth;
-                    task.split = count > 0 && wants_split(m_idx.data() + task.begin, count);
+                    task.split = count > 0 && wants_split(m_idx.data() + task.begin, count, max_extent(m_node_box[task.node]));
                     if (!task.split || depth >= m_p.max_depth) continue;
                     partition(task.begin, task.end, m_node_box[task.node].center(), task.bucket);
                 }
@@ -269,6 +282,11 @@ public:
         }
     }
 
+    static double max_extent(const Box &b) {
+        Vec3 e = b.extent();
+        return std::max({ e.x, e.y, e.z });
+    }
+
     /// Sort samples [begin, end) into the 8 children of a box split at c,
     /// stable in sample order; bucket[b] .. bucket[b + 1] is child b's range.
     void partition(size_t begin, size_t end, const Vec3 &c, size_t bucket[9]) {
@@ -308,6 +326,7 @@ private:
     const TreeParameters &m_p;
     Tree &m_tree;
     double m_normal_step = 0;
+    double m_normal_floor = 0;  ///< size below which the normal criterion is not judged
     std::vector<uint8_t> m_flags;     // extremum bits: (max x, min x, max y, ...)
     std::vector<uint32_t> m_extremum_samples[6], m_extremum_label[6];
     std::vector<uint32_t> m_idx, m_tmp;

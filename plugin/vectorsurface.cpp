@@ -105,8 +105,9 @@ iteration solves o + t d = F(u, v).
 
  * - max_normal_angle
    - |float|
-   - Half-angle in radians of the normal cone for ``split="extrema+normals"``.
-     (Default: 0.25)
+   - Half-angle in radians of the normal cone for ``split="extrema+normals"``,
+     judged in domains larger than 16 L_min gamma and in the octree's first four
+     levels. (Default: 0.25)
 
  * - max_samples
    - |int|

@@ -9,7 +9,7 @@ import pytest
 
 import mitsuba as mi
 
-from conftest import SPHERE, TORUS
+from conftest import SPHERE, TORUS, random_rays, trace
 from vecsurf.bench import tree_stats as stats
 
 FIELDS = ["samples", "dp", "depth", "nodes", "leaves", "surface_leaves", "neighbor_leaves",
@@ -110,3 +110,45 @@ def test_to_world_update_rebuilds(variant_llvm):
     after = np.array(shape.bbox().max)
     assert after[0] == pytest.approx(before[0] + 5, abs=1e-3)
     assert shape.bbox(0).min[0] > 3
+
+
+# The exponential shell of the speed issue: curvature and derivatives grow
+# by e^(18/4) = 90 from one end to the other
+SHELL = {"type": "vectorsurface", "x": "exp(v/4)*(1.2 + cos(u))*cos(v)",
+         "y": "exp(v/4)*(1.2 + cos(u))*sin(v)", "z": "exp(v/4)*(sin(u) - 1.5) + 0.3*v",
+         "u_max": "2*pi", "v_min": -12.0, "v_max": 6.0}
+
+
+def test_tree_follows_the_surface_not_its_worst_corner(variant_llvm):
+    """The shell's coiled small end no longer splits to max_depth: there the
+    normal criterion is not judged in domains below 16 margins (the
+    paper's criterion still is), so the tree is under 2 MB (it was 6.6 MB,
+    24 000 domains). It stays hole-free: 60 000 random rays against hits of
+    a 1.6M-triangle mesh polished by Newton on F in float64 (an evaluator of
+    its own, vecsurf.truth.Parametric): every ray whose polished hit has
+    |cos| >= 0.05 is hit, at that t (1e-5 relative)."""
+    from vecsurf.truth import Parametric, polish_hits
+    scene = mi.load_dict({"type": "scene", "s": dict(SHELL)})
+    (shape,) = scene.shapes()
+    s = stats(shape)
+    assert s["tree_memory"] < 2 * 2**20, s["tree_memory"]
+    assert s["max_depth_leaves"] == 0
+    mesh = mi.load_dict({"type": "scene", "s": dict(SHELL, type="vectormesh", u_res=200, v_res=4000)})
+    bb = shape.bbox()
+    rng = np.random.default_rng(31)
+    o, d = random_rays(60_000, np.array(bb.min), np.array(bb.max), rng)
+    valid, t, n, p, uv = trace(scene, o, d)
+    m_valid, m_t, _, _, m_uv = trace(mesh, o, d)
+    F = Parametric(SHELL)
+    hit, t_true, n_true = polish_hits(F, o, d, m_valid, m_t, m_uv)
+    cos = np.abs(np.sum(d.astype(np.float64) * n_true, axis=1))
+    steady = hit & (cos >= 0.05)
+    assert steady.sum() > 10_000
+    holes = steady & ~valid
+    assert holes.sum() == 0, f"{holes.sum()} holes of {steady.sum()}"
+    # Every hit of the shape is a root (it polishes to itself), and none is
+    # farther than the mesh's: the mesh may miss a thin coil before it
+    own, t_own, _ = polish_hits(F, o, d, valid, t, uv)
+    assert own[valid].all()
+    assert (np.abs(t_own - t)[valid] <= 1e-5 * t[valid]).all()
+    assert (t[steady] <= t_true[steady] * (1 + 1e-5)).all()

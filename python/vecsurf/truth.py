@@ -219,8 +219,12 @@ class Parametric:
 def polish_hits(surface: Parametric, o, d, valid, t, uv, iterations=8):
     """Newton on F(u, v) - o - t d = 0 from approximate hits (a fine mesh's):
     (hit, t, n) where the iteration converged to a residual below 1e-9."""
-    o = o.astype(np.float64)
-    d = d.astype(np.float64)
+    with np.errstate(all="ignore"):  # rays that do not converge may overflow: not hits
+        return _polish(surface, o.astype(np.float64), d.astype(np.float64), valid, t, uv,
+                       iterations)
+
+
+def _polish(surface, o, d, valid, t, uv, iterations):
     u, v = surface.from_uv01(uv)
     t = np.where(valid, t, 0.0).astype(np.float64)
     for _ in range(iterations):
