@@ -150,5 +150,5 @@ def test_tree_follows_the_surface_not_its_worst_corner(variant_llvm):
     # farther than the mesh's: the mesh may miss a thin coil before it
     own, t_own, _ = polish_hits(F, o, d, valid, t, uv)
     assert own[valid].all()
-    assert (np.abs(t_own - t)[valid] <= 1e-5 * t[valid]).all()
+    assert (np.abs(t_own[valid] - t[valid]) <= 1e-5 * t[valid]).all()
     assert (t[steady] <= t_true[steady] * (1 + 1e-5)).all()
