@@ -1,19 +1,17 @@
 /*
-    lanes.h -- the value types the per-domain iteration runs on: one ray in
-    double, or the rays of an Embree packet side by side in a
-    dr::Packet<double, W> (one instruction serves W lanes). The iteration is
-    written once, with masks; on double a mask is a bool and every select a
-    branch.
+    lanes.h -- what the geometry is written over: double (the tree and the
+    iteration) and Dr.Jit's types (the JIT arrays of the interaction, whose
+    lanes are the rays of a kernel): select on both, and DrMath, the math the
+    expression evaluator runs on Dr.Jit's types.
 */
 
 #pragma once
 
 #include <drjit/math.h>
-#include <drjit/packet.h>
 
 #include <cmath>
 
-/// Small helpers on lanes: inlined, or a packet goes through memory at each call.
+/// Small helpers of the hot paths, always inlined.
 #define VECSURF_INLINE inline __attribute__((always_inline))
 
 namespace vecsurf {
@@ -22,25 +20,12 @@ namespace dr = drjit;
 
 template <typename T> using LaneMask = dr::mask_t<T>;
 
-VECSURF_INLINE bool lanes_any(bool m) { return m; }
-VECSURF_INLINE bool lanes_all(bool m) { return m; }
-VECSURF_INLINE bool lanes_none(bool m) { return !m; }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> VECSURF_INLINE bool lanes_any(const M &m) { return dr::any(m); }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> VECSURF_INLINE bool lanes_all(const M &m) { return dr::all(m); }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> VECSURF_INLINE bool lanes_none(const M &m) { return dr::none(m); }
-
 VECSURF_INLINE double select(bool m, double a, double b) { return m ? a : b; }
 VECSURF_INLINE bool select(bool m, bool a, bool b) { return m ? a : b; }
 template <typename M, typename T, std::enable_if_t<dr::is_array_v<M>, int> = 0>
 VECSURF_INLINE T select(const M &m, const T &a, const T &b) { return dr::select(m, a, b); }
 
-/// Lanes set in a mask (1 or 0 on a bool), for the counters.
-inline uint64_t lanes_count(bool m) { return m ? 1 : 0; }
-template <typename M, std::enable_if_t<dr::is_array_v<M>, int> = 0> uint64_t lanes_count(const M &m) {
-    return (uint64_t) dr::count(m);
-}
-
-/// Math on Dr.Jit types: JIT arrays (the interaction) and packets (the iteration).
+/// Math on Dr.Jit types.
 template <typename Float_> struct DrMath {
     using T = Float_;
     static T sin(const T &x) { return dr::sin(x); }
@@ -63,13 +48,5 @@ template <typename Float_> struct DrMath {
         return dr::select(a < b, x, y);
     }
 };
-
-VECSURF_INLINE double lane_sqrt(double x) { return std::sqrt(x); }
-VECSURF_INLINE double lane_abs(double x) { return std::abs(x); }
-VECSURF_INLINE bool lane_isfinite(double x) { return std::isfinite(x); }
-template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0> VECSURF_INLINE T lane_sqrt(const T &x) { return dr::sqrt(x); }
-template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0> VECSURF_INLINE T lane_abs(const T &x) { return dr::abs(x); }
-template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0>
-VECSURF_INLINE LaneMask<T> lane_isfinite(const T &x) { return dr::isfinite(x); }
 
 } // namespace vecsurf

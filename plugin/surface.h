@@ -20,7 +20,7 @@
 
 namespace vecsurf {
 
-/// A point or vector; T is double, or a packet of lanes (see lanes.h).
+/// A point or vector (T = double).
 template <typename T> struct Vec3T {
     T x = T(0.0), y = T(0.0), z = T(0.0);
     Vec3T() = default;
@@ -66,7 +66,7 @@ inline float round_up(double x) {
 template <typename T> VECSURF_INLINE Vec3T<T> cross(const Vec3T<T> &a, const Vec3T<T> &b) {
     return { a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x };
 }
-template <typename T> VECSURF_INLINE T norm(const Vec3T<T> &a) { return lane_sqrt(dot(a, a)); }
+template <typename T> VECSURF_INLINE T norm(const Vec3T<T> &a) { return std::sqrt(dot(a, a)); }
 
 /// F_u x F_v counts as vanishing (a pole, an apex) below this fraction of
 /// |F_u| |F_v|; the normal is then taken this fraction of the ranges inside.
@@ -91,9 +91,6 @@ template <typename T> struct SurfacePointT {
 };
 using SurfacePoint = SurfacePointT<double>;
 
-/// The math evaluate() runs on for a lane type.
-template <typename T> struct LaneMathOf { using type = DrMath<T>; };
-template <> struct LaneMathOf<double> { using type = ScalarMath; };
 
 /// ... and its second derivatives.
 struct SurfacePoint2 : SurfacePoint {
@@ -136,17 +133,9 @@ struct Surface {
     double wrap_u_value(double u) const { return wrap(u, wrap_u, u_min, u_max); }
     double wrap_v_value(double v) const { return wrap(v, wrap_v, v_min, v_max); }
 
-    /// The same on lanes (a parameter that wraps, into its range).
+    /// The same for a parameter that may not wrap (then x as it is).
     static double wrap(double x, bool wraps, double lo, double hi) {
         return wraps && (x < lo || x >= hi) ? wrap(x, lo, hi) : x;
-    }
-    template <typename T, std::enable_if_t<dr::is_array_v<T>, int> = 0>
-    static T wrap(const T &x, bool wraps, double lo, double hi) {
-        if (!wraps) return x;
-        double period = hi - lo;
-        T y = x - dr::floor((x - lo) * (1.0 / period)) * period;
-        y = dr::select(y >= hi, y - period, dr::select(y < lo, y + period, y));
-        return dr::select(x < lo || x >= hi, y, x);
     }
 
     /// Object-space F, F_u, F_v (registers supplied by the caller).
@@ -159,9 +148,9 @@ struct Surface {
                            regs, out);
     }
 
-    /// World-space F, F_u, F_v at (u, v): one point, or a packet of lanes.
-    template <typename T> SurfacePointT<T> eval(const T &u, const T &v) const {
-        using J = Jet<T, 1, typename LaneMathOf<T>::type>;
+    /// World-space F, F_u, F_v at (u, v).
+    SurfacePoint eval(double u, double v) const {
+        using J = ScalarJet;
         J out[3];
         if (program.size() <= StackRegisters) {
             J regs[StackRegisters];  // the common case: no thread-local lookup

@@ -54,7 +54,7 @@ public:
         Hit best;
         VECSURF_COUNT(lanes);
         Walk walk(*this, ray);
-        std::optional<DomainIteration::PreparedRay<double>> pr;  // when a leaf is reached
+        std::optional<DomainIteration::PreparedRay> pr;  // when a leaf is reached
         // Pieces the ray crosses at most once where that crossing is known (a
         // piece lies in several domains): nothing nearer there
         uint32_t best_piece = (uint32_t) -1;
@@ -65,9 +65,8 @@ public:
             if ((lp.piece == best_piece && best.single) || settled.has(lp.piece)) continue;
             if (!pr) pr.emplace(m_iteration.prepare(ray));
             pr->ray.maxt = std::min(ray.maxt, best.t);
-            const Piece *piece = &m_tree.pieces[lp.piece];
-            BoxT<double> box(m_tree.domains[lp.domain].box.expanded(m_tree.margin));
-            Hit h = m_iteration.intersect_piece(*pr, PieceT<double>(&piece), box, any_hit);
+            Box box = m_tree.domains[lp.domain].box.expanded(m_tree.margin);
+            Hit h = m_iteration.intersect_piece(*pr, m_tree.pieces[lp.piece], box, any_hit);
             if (h.settled) settled.add(lp.piece);
             if (h.t < best.t) {
                 best = h;

@@ -650,9 +650,7 @@ public:
             << " pieces " << vecsurf::counters.pieces << " newton " << vecsurf::counters.newton
             << " evals " << vecsurf::counters.evals << " hits " << vecsurf::counters.hits
             << " fails " << vecsurf::counters.fails << " beyond " << vecsurf::counters.beyond
-            << " outside " << vecsurf::counters.outside << " groups " << vecsurf::counters.groups
-            << " piece_groups " << vecsurf::counters.piece_groups << " newton_groups "
-            << vecsurf::counters.newton_groups << " eval_groups " << vecsurf::counters.eval_groups
+            << " outside " << vecsurf::counters.outside
             << "," << std::endl
 #endif
             << "  to_world = " << string::indent(m_to_world, 13) << "," << std::endl
