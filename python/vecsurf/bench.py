@@ -2,12 +2,17 @@
 alternatives a user would pick, as ratios measured side by side in one run.
 
 - the vector sphere against Mitsuba's built-in analytic `sphere`;
-- the vector torus against a triangle mesh of the same torus (64 x 32 quads,
-  4 096 triangles);
-- the tree's build time and memory at the default gamma, and the memory of a
-  mesh with the same normal accuracy;
+- the vector torus against triangle meshes of the same torus: 64 x 32 quads
+  (4 096 triangles) and 1024 x 512 (1 048 576);
 - Newell's teapot (32 Bezier patches in one tree) against `vectormesh`
-  tessellations of the same patches at two chord errors.
+  tessellations of the same patches at two chord errors;
+- 1, 4 and 16 tori side by side against as many 4 096-triangle meshes (the
+  tori share one tree);
+- `traversal_only` rows: the walk of the tree alone, every domain reporting
+  no hit (the floor of the walk);
+- the trees' build time and memory against the memory of the meshes
+  (positions and indices, and all Mitsuba keeps of a mesh), the load of the
+  16 tori and of an exponential shell.
 
 With `--on-demand`: the cost of computing interaction fields nobody asked
 for. The vector torus in a diffuse, untextured scene and in a textured,
@@ -16,7 +21,7 @@ ray flags ask for) and with `compute_all` (every field, second derivatives
 included, as if every ray asked for everything).
 
 Times are medians of `--repeats` renders after one warm-up render (which
-also compiles and caches Dr.Jit's kernels), all in this one process; the two
+also compiles and caches Dr.Jit's kernels), all in this one process; the
 scenes of a comparison take turns. The helpers here (scene, timing, tree
 statistics, machine) also serve `python -m vecsurf study`.
 """
@@ -40,7 +45,7 @@ from vecsurf.truth import SPHERE, TORUS
 TEAPOT_DIAGONAL = 8.3
 
 
-def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35):
+def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35, center=(0.0, 0.0, 0.0)):
     """A torus mesh with nu x nv quads (2 nu nv triangles) and exact normals."""
     import mitsuba as mi
 
@@ -48,7 +53,7 @@ def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35):
     v = np.linspace(0, 2 * np.pi, nv, endpoint=False)
     U, V = np.meshgrid(u, v, indexing="ij")
     P = np.stack([(R + r * np.cos(V)) * np.cos(U), (R + r * np.cos(V)) * np.sin(U),
-                  r * np.sin(V)], axis=-1).reshape(-1, 3)
+                  r * np.sin(V)], axis=-1).reshape(-1, 3) + np.asarray(center)
     N = np.stack([np.cos(V) * np.cos(U), np.cos(V) * np.sin(U), np.sin(V)],
                  axis=-1).reshape(-1, 3)
     idx = lambda i, j: (i % nu) * nv + (j % nv)  # noqa: E731
@@ -67,15 +72,18 @@ def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35):
     return mesh
 
 
-def scene_with(shape, res: int, spp: int):
+def scene_with(shape, res: int, spp: int, origin=(0, -4.5, 2.2), shapes=None):
+    """The bench's stage (path depth 3, a point light, a constant sky, a floor)
+    with `shape`, or with the dict `shapes` of several, seen from `origin`."""
     import mitsuba as mi
 
+    more = shapes if shapes is not None else {"shape": shape}
     return mi.load_dict({
         "type": "scene",
         "integrator": {"type": "path", "max_depth": 3},
         "sensor": {
             "type": "perspective", "fov": 35,
-            "to_world": mi.ScalarTransform4f().look_at(origin=[0, -4.5, 2.2], target=[0, 0, 0],
+            "to_world": mi.ScalarTransform4f().look_at(origin=list(origin), target=[0, 0, 0],
                                                        up=[0, 0, 1]),
             "film": {"type": "hdrfilm", "width": res, "height": res},
             "sampler": {"type": "independent", "sample_count": spp},
@@ -83,8 +91,8 @@ def scene_with(shape, res: int, spp: int):
         "light": {"type": "point", "position": [2, -3, 4], "intensity": {"type": "rgb", "value": 20}},
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.2}},
         "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1.05])
-                  @ mi.ScalarTransform4f().scale(5), "bsdf": {"type": "diffuse"}},
-        "shape": shape,
+                  @ mi.ScalarTransform4f().scale(10), "bsdf": {"type": "diffuse"}},
+        **more,
     })
 
 
@@ -247,33 +255,71 @@ def run_on_demand(args) -> int:
     return 0
 
 
+#: The exponential shell of the speed issue (curvature grows 90x along v)
+SHELL = {"type": "vectorsurface", "x": "exp(v/4)*(1.2 + cos(u))*cos(v)",
+         "y": "exp(v/4)*(1.2 + cos(u))*sin(v)", "z": "exp(v/4)*(sin(u) - 1.5) + 0.3*v",
+         "u_max": "2*pi", "v_min": -12.0, "v_max": 6.0}
+
+
+def tori(n: int, shape=None):
+    """n = 1, 4 or 16 tori on a square grid 3 apart, centred: copies of the
+    vectorsurface dict `shape`, or (None) 4 096-triangle meshes."""
+    import mitsuba as mi
+
+    side = int(round(n ** 0.5))
+    out = {}
+    for i in range(n):
+        c = (3.0 * (i % side - (side - 1) / 2), 3.0 * (i // side - (side - 1) / 2), 0.0)
+        out[f"torus{i}"] = (torus_mesh(64, 32, center=c) if shape is None else
+                            dict(shape, to_world=mi.ScalarTransform4f().translate(list(c))))
+    return out
+
+
+def mesh_bytes(vertices: int, triangles: int) -> tuple[int, int]:
+    """A mesh's positions and indices (float32, uint32), and all Mitsuba keeps
+    of it here (positions, normals, uv per vertex)."""
+    return vertices * 12 + triangles * 12, vertices * 32 + triangles * 12
+
+
+def load_time(shape: dict) -> tuple[float, object]:
+    import mitsuba as mi
+
+    t0 = time.perf_counter()
+    loaded = mi.load_dict(dict(shape))
+    return time.perf_counter() - t0, loaded
+
+
 def run(args) -> int:
     import mitsuba as mi
 
     if getattr(args, "on_demand", False):
         return run_on_demand(args)
     res, spp, rep = args.res, args.spp, args.repeats
-    rows = []
+    rows, floors = [], []
 
-    def pair(name_a, shape_a, name_b, shape_b, floor=False):
-        """Render time of a against b. With `floor`, also a with traversal_only
-        (Embree's traversal of the domains and the callbacks, no iteration):
-        the least a's render can cost with one Embree primitive per domain."""
-        shapes = [shape_a, shape_b] + ([dict(shape_a, traversal_only=True)] if floor else [])
-        times, _, _ = time_renders([scene_with(s, res, spp) for s in shapes], rep)
+    def pair(name_a, scene_a, name_b, scene_b, floor_scene=None):
+        """Render time of a against b, rendering in turns; with `floor_scene`
+        (a with traversal_only) also the walk alone."""
+        scenes = [scene_a, scene_b] + ([floor_scene] if floor_scene is not None else [])
+        times, _, _ = time_renders(scenes, rep)
         ta, tb = times[:2]
         rows.append((f"{name_a} / {name_b}", ta, tb, ta / tb))
-        line = f"{name_a:28s} {ta:7.3f} s   {name_b:28s} {tb:7.3f} s   ratio {ta / tb:5.2f}"
-        if floor:
+        line = f"{name_a:30s} {ta:7.3f} s   {name_b:34s} {tb:7.3f} s   ratio {ta / tb:5.2f}"
+        if floor_scene is not None:
             floors.append((f"{name_a} / {name_b}", times[2], times[2] / tb))
-            line += f"   (traversal alone {times[2]:.3f} s, ratio {times[2] / tb:.2f})"
-        print(line)
+            line += f"   (walk alone {times[2]:.3f} s, ratio {times[2] / tb:.2f})"
+        print(line, flush=True)
 
-    floors = []
+    def one(shape, **kw):
+        return scene_with(shape, res, spp, **kw)
+
     print(f"vecsurf bench: {mi.variant()}, path depth 3, {res}x{res}, {spp} spp, "
           f"median of {rep}; {machine()}")
-    pair("vectorsurface sphere", SPHERE, "built-in sphere", {"type": "sphere"}, floor=True)
-    pair("vectorsurface torus", TORUS, "mesh torus 4096 tris", torus_mesh(64, 32), floor=True)
+    pair("vectorsurface sphere", one(SPHERE), "built-in sphere", one({"type": "sphere"}),
+         one(dict(SPHERE, traversal_only=True)))
+    pair("vectorsurface torus", one(TORUS), "mesh torus 4096 tris", one(torus_mesh(64, 32)),
+         one(dict(TORUS, traversal_only=True)))
+    pair("vectorsurface torus", one(TORUS), "mesh torus 1048576 tris", one(torus_mesh(1024, 512)))
 
     # The teapot, scaled into the same frame as the torus
     fit = {"to_world": mi.ScalarTransform4f().translate([0, 0, -0.6]) @
@@ -284,31 +330,42 @@ def run(args) -> int:
         mesh = {"type": "vectormesh", "filename": vecsurf.teapot_path(), **fit,
                 "chord_error": chord * TEAPOT_DIAGONAL * 0.4}
         ms = tree_stats(mi.load_dict(dict(mesh)))
-        tris = int(ms["face_count"])
-        # float32 positions, normals and uv per vertex, uint32 indices per face
-        meshes.append((chord, tris, int(ms["vertex_count"]) * 32 + tris * 12))
-        pair("vectorsurface teapot", teapot, f"mesh teapot {tris} tris", mesh)
-    st_teapot = tree_stats(mi.load_dict(dict(teapot)))
-    teapot_line = (f"teapot tree: {st_teapot['domains']:.0f} domains, "
-                   f"{st_teapot['tree_memory']:.0f} bytes, build {st_teapot['build_time']:.2f} s; "
-                   + "; ".join(f"mesh at chord {c:g} x diagonal: {t} triangles, {b} bytes"
-                               for c, t, b in meshes))
-    print(teapot_line)
+        meshes.append((chord, int(ms["face_count"]), int(ms["vertex_count"])))
+        pair("vectorsurface teapot", one(teapot), f"mesh teapot {meshes[-1][1]} tris", one(mesh))
 
-    builds = []
-    for k in range(3):
-        t0 = time.perf_counter()
-        torus = mi.load_dict(dict(TORUS))
-        builds.append(time.perf_counter() - t0)
-    st = tree_stats(torus)
-    mem = int(st["tree_memory"])
-    # A mesh whose mean normal error is under 0.1 degree needs about 262 000 triangles
-    # (float32 positions and normals, uint32 indices, shared vertices)
-    mesh_tris = 262_144
-    mesh_bytes = (mesh_tris // 2) * 24 + mesh_tris * 12
-    print(f"torus tree: build {statistics.median(builds):.3f} s (median of 3 loads), "
-          f"{st['domains']:.0f} domains, memory {mem} bytes; mesh of {mesh_tris} triangles "
-          f"{mesh_bytes} bytes; ratio {mem / mesh_bytes:.3f}")
+    # Many tori side by side, seen from (0, -12, 8): one tree for all of them
+    for n in (1, 4, 16):
+        pair(f"{n} vectorsurface tori", one(None, origin=(0, -12, 8), shapes=tori(n, TORUS)),
+             f"{n} mesh tori 4096 tris", one(None, origin=(0, -12, 8), shapes=tori(n)))
+
+    # Trees: build (the first load: the cache shares later ones), memory
+    print()
+    memory = []
+    st = tree_stats(mi.load_dict(dict(TORUS, gamma=2.0**-10 * (1 + 1e-9))))  # its own tree
+    memory.append(("torus", st, None))
+    st_teapot = tree_stats(mi.load_dict(dict(teapot, gamma=2.0**-10 * (1 + 1e-9))))
+    chord, tris, verts = meshes[1]
+    memory.append(("teapot", st_teapot, (f"teapot mesh {tris} tris", *mesh_bytes(verts, tris))))
+    t16, scene16 = load_time({"type": "scene", **tori(16, dict(TORUS, gamma=2.0**-10 * (1 - 1e-9)))})
+    t_shell, shell = load_time(SHELL)
+    st_shell = tree_stats(shell)
+    memory.append(("exponential shell", st_shell, None))
+    # A torus mesh whose mean normal error is under 0.1 degree: about 262 000 triangles
+    torus_mesh_pi = mesh_bytes(131_072, 262_144)
+    memory[0] = ("torus", memory[0][1], ("torus mesh 262144 tris", *torus_mesh_pi))
+    lines = []
+    for name, s_, m in memory:
+        line = (f"{name} tree: {s_['domains']:.0f} domains, {s_['tree_memory']:.0f} bytes, "
+                f"build {s_['build_time']:.3f} s")
+        if m is not None:
+            line += (f"; {m[0]}: positions + indices {m[1]} bytes (ratio "
+                     f"{s_['tree_memory'] / m[1]:.2f}), all Mitsuba keeps {m[2]} bytes")
+        lines.append(line)
+        print(line)
+    lines.append(f"16 tori: load {t16:.2f} s (one tree, shared by "
+                 f"{tree_stats(scene16.shapes()[0])['tree_shared_by']:.0f} shapes); "
+                 f"exponential shell: load {t_shell:.2f} s")
+    print(lines[-1])
     if args.output:
         with open(args.output, "w") as f:
             f.write(f"Measured by `python -m vecsurf bench` ({mi.variant()}, path depth 3, "
@@ -316,13 +373,10 @@ def run(args) -> int:
             f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
             for name, ta, tb, r in rows:
                 f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
-            f.write("\nThe same renders with `traversal_only` (Embree traverses the domains, "
-                    "every callback reports no hit: the floor of one Embree primitive per "
-                    "domain):\n\n| comparison | traversal alone (s) | ratio |\n|---|---|---|\n")
+            f.write("\nThe same renders with `traversal_only` (every ray walks the tree, every "
+                    "domain reports no hit: the floor of the walk):\n\n"
+                    "| comparison | walk alone (s) | ratio |\n|---|---|---|\n")
             for name, tf, r in floors:
                 f.write(f"| {name} | {tf:.3f} | {r:.2f} |\n")
-            f.write(f"\n{teapot_line[0].upper() + teapot_line[1:]}.\n")
-            f.write(f"\nTorus tree at the default gamma: build {statistics.median(builds):.3f} s, "
-                    f"{st['domains']:.0f} domains, {mem} bytes; a 262 144-triangle mesh: "
-                    f"{mesh_bytes} bytes (ratio {mem / mesh_bytes:.3f}).\n")
+            f.write("\n" + "\n".join(f"- {l[0].upper() + l[1:]}." for l in lines) + "\n")
     return 0
