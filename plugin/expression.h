@@ -3,13 +3,18 @@
 
     A surface F(u, v) = (x, y, z) is written as three expressions. They are
     parsed once, at load time, into one straight-line program (a DAG in
-    topological order, common subexpressions shared, constants folded). The
-    program is then evaluated over a Jet: the value and its exact partial
-    derivatives by forward-mode differentiation, to first or second order.
+    topological order, common subexpressions shared, numbers folded). The
+    shape's named constants are the program's parameters: an instruction
+    loads parameter k, so that they can change (and carry gradients) without
+    parsing again. The program is evaluated over a Jet: the value and its
+    exact partial derivatives by forward-mode differentiation, to first or
+    second order.
 
-    The same evaluator runs on double (sampling, per-domain iteration) and on
-    Dr.Jit's JIT types (compute_surface_interaction), where each instruction
-    traces to a few arithmetic operations and nothing else.
+    The same evaluator runs on double (sampling, per-domain iteration: the
+    parameters' current values) and on Dr.Jit's JIT types
+    (compute_surface_interaction: the parameters as the shape's own floats,
+    attached to the AD graph when they carry gradients), where each
+    instruction traces to a few arithmetic operations and nothing else.
 */
 
 #pragma once
@@ -34,7 +39,7 @@ struct ExpressionError : std::runtime_error {
 };
 
 enum class Op : uint8_t {
-    Const, U, V,
+    Const, U, V, Param,
     Add, Sub, Mul, Div, Neg, PowInt, Pow,
     Sin, Cos, Tan, Asin, Acos, Atan, Atan2,
     Sinh, Cosh, Tanh, Exp, Log, Sqrt, Abs, Min, Max
@@ -43,7 +48,7 @@ enum class Op : uint8_t {
 struct Instr {
     Op op;
     uint32_t a = 0, b = 0;  ///< operand registers (instructions before this one)
-    int32_t k = 0;          ///< exponent of PowInt
+    int32_t k = 0;          ///< exponent of PowInt, index of Param
     double c = 0.0;         ///< value of Const
     /// sin(a) and cos(a) of one argument are computed together by the first
     /// of the two (one sincos call): its partner's index, and a flag on the second
@@ -59,6 +64,8 @@ constexpr size_t MaxInstructions = 1024;
 struct Program {
     std::vector<Instr> code;
     std::array<uint32_t, 3> out{ { 0, 0, 0 } };
+    /// Current values of the parameters (the named constants): Param k loads params[k].
+    std::vector<double> params;
     /// Per instruction: does it depend on v? (The sampling evaluates the rest
     /// once per row of constant u.)
     std::vector<uint8_t> uses_v;
@@ -71,7 +78,8 @@ struct Program {
             bool binary = in.op == Op::Add || in.op == Op::Sub || in.op == Op::Mul ||
                           in.op == Op::Div || in.op == Op::Pow || in.op == Op::Atan2 ||
                           in.op == Op::Min || in.op == Op::Max;
-            bool leaf = in.op == Op::Const || in.op == Op::U || in.op == Op::V;
+            bool leaf = in.op == Op::Const || in.op == Op::U || in.op == Op::V ||
+                        in.op == Op::Param;
             uses_v[i] = in.op == Op::V ||
                         (!leaf && (uses_v[in.a] || (binary && uses_v[in.b])));
         }
@@ -87,9 +95,14 @@ enum class Pass { All, WithoutV, WithV };
 
 class Parser {
 public:
-    /// `constants` are the named values (pi, e and the shape's float properties)
-    explicit Parser(const std::map<std::string, double> &constants)
-        : m_constants(constants) { }
+    /// `constants` are numbers by name (pi, e), folded like numbers;
+    /// `parameters` the shape's named constants, which the program loads
+    /// (Param k is parameters[k]; a constant expression folds its value).
+    Parser(const std::map<std::string, double> &constants,
+           const std::vector<std::pair<std::string, double>> &parameters)
+        : m_constants(constants), m_parameters(parameters) {
+        for (const auto &p : parameters) m_program.params.push_back(p.second);
+    }
 
     /// Parse one expression into the shared program; returns its register.
     /// With `allow_uv == false` the expression must be constant.
@@ -107,7 +120,8 @@ public:
         return r;
     }
 
-    /// Evaluate a constant expression (range bounds such as "2*pi").
+    /// Evaluate a constant expression (range bounds such as "2*pi"), with
+    /// the parameters' current values.
     double parse_constant(const std::string &text) {
         uint32_t r = parse(text, false);
         return m_program.code[r].c;
@@ -242,12 +256,19 @@ private:
             return node(name == "u" ? Op::U : Op::V);
         }
         auto it = m_constants.find(name);
-        if (it == m_constants.end()) {
-            m_pos = start;
-            fail("unknown identifier '" + name +
-                 "' (use u, v, pi, e, a number, or declare it as a <float> property of the shape)");
+        if (it != m_constants.end())
+            return constant(it->second);
+        for (size_t k = 0; k < m_parameters.size(); ++k) {
+            if (m_parameters[k].first != name) continue;
+            if (!m_allow_uv) return constant(m_parameters[k].second);
+            Instr in;
+            in.op = Op::Param;
+            in.k = (int32_t) k;
+            return emit(in);
         }
-        return constant(it->second);
+        m_pos = start;
+        fail("unknown identifier '" + name +
+             "' (use u, v, pi, e, a number, or declare it as a <float> property of the shape)");
     }
 
     uint32_t call(const std::string &name, const std::vector<uint32_t> &args,
@@ -371,6 +392,7 @@ private:
     }
 
     std::map<std::string, double> m_constants;
+    std::vector<std::pair<std::string, double>> m_parameters;
     std::map<std::tuple<int, uint32_t, uint32_t, int32_t, double>, uint32_t> m_cse;
     Program m_program;
     std::string m_text;
@@ -480,19 +502,22 @@ template <typename T> T pow_int(const T &x, int k) {
 /// `regs` has room for program.size() jets (caller provides, no allocation).
 /// With Pass::WithoutV only the instructions that do not depend on v run (once
 /// per row of constant u), with Pass::WithV the others (regs keep the first).
+/// `params`, when given, are the parameters on T (the shape's floats, attached
+/// when they carry gradients); otherwise program.params.
 template <int Order, typename M, typename T>
 void evaluate(const Program &program, const T &u, const T &v,
-              Jet<T, Order, M> *regs, Jet<T, Order, M> out[3], Pass pass = Pass::All) {
+              Jet<T, Order, M> *regs, Jet<T, Order, M> out[3], Pass pass = Pass::All,
+              const T *params = nullptr) {
     using J = Jet<T, Order, M>;
     const T zero(0.0), one(1.0), two(2.0);
     /* Threaded dispatch: each instruction jumps to the next one's handler
        itself, so that the branch predictor learns the program's sequence of
        operations (a shared switch mispredicts on most instructions). */
     static void *const handler[] = {
-        &&op_Const, &&op_U, &&op_V, &&op_Add, &&op_Sub, &&op_Mul, &&op_Div, &&op_Neg,
-        &&op_PowInt, &&op_Pow, &&op_Sin, &&op_Cos, &&op_Tan, &&op_Asin, &&op_Acos, &&op_Atan,
-        &&op_Atan2, &&op_Sinh, &&op_Cosh, &&op_Tanh, &&op_Exp, &&op_Log, &&op_Sqrt, &&op_Abs,
-        &&op_Min, &&op_Max
+        &&op_Const, &&op_U, &&op_V, &&op_Param, &&op_Add, &&op_Sub, &&op_Mul, &&op_Div,
+        &&op_Neg, &&op_PowInt, &&op_Pow, &&op_Sin, &&op_Cos, &&op_Tan, &&op_Asin, &&op_Acos,
+        &&op_Atan, &&op_Atan2, &&op_Sinh, &&op_Cosh, &&op_Tanh, &&op_Exp, &&op_Log, &&op_Sqrt,
+        &&op_Abs, &&op_Min, &&op_Max
     };
     static_assert(sizeof(handler) / sizeof(handler[0]) == (size_t) Op::Max + 1);
     const size_t n = program.code.size();
@@ -524,6 +549,8 @@ void evaluate(const Program &program, const T &u, const T &v,
                 R = J::constant(u); R.du = one; VECSURF_NEXT;
             op_V:
                 R = J::constant(v); R.dv = one; VECSURF_NEXT;
+            op_Param:
+                R = J::constant(params ? params[IN.k] : T(program.params[IN.k])); VECSURF_NEXT;
             op_Add:
                 R.v = A.v + B.v; R.du = A.du + B.du; R.dv = A.dv + B.dv;
                 if constexpr (Order == 2) { R.uu = A.uu + B.uu; R.uv = A.uv + B.uv; R.vv = A.vv + B.vv; }

@@ -5,6 +5,10 @@
     Bezier patches, the normal (the limit normal at a pole), uv, dp_du/dp_dv
     and dn_du/dn_dv as the ray flags ask. The shape (vectorsurface.cpp)
     calls it for hits, sampled positions and eval_parameterization.
+
+    In *_ad_* variants a hit is attached to the AD graph with respect to the
+    ray and theta (to_world and the named constants) by implicit
+    differentiation at the root that the detached search found (hit()).
 */
 
 #pragma once
@@ -24,6 +28,25 @@ public:
     struct Options {
         bool flip_normals = false;
         bool compute_all = false;  ///< every field whatever the ray flags ask (benchmarks)
+    };
+
+    /// theta: what F depends on besides (u, v): the object to world transform
+    /// and the figure's named constants (the programs' parameters), as the
+    /// shape holds them (attached when they carry gradients).
+    struct Theta {
+        const AffineTransform4f &to_world;
+        const std::vector<Float> &constants;
+
+        bool grad_enabled() const {
+            bool any = dr::grad_enabled(to_world.matrix);
+            for (const Float &c : constants) any |= dr::grad_enabled(c);
+            return any;
+        }
+    };
+
+    /// F_u, F_v and N = F_u x F_v at a parameter point, in world space.
+    struct Tangents {
+        Vector3f fu, fv, N;
     };
 
     /// A surface's parameter ranges as the interaction reads them (see upload).
@@ -109,27 +132,23 @@ public:
         return R;
     }
 
-    /// Everything the ray flags ask for at (u, v) of `surface`, for `shape`
-    /// placed by M; t is left to the caller.
-    SurfaceInteraction3f at(Float u, Float v, const UInt32 &surface, uint32_t ray_flags,
-                            const AffineTransform4f &M, const Options &opt, const Shape *shape,
-                            Mask active) const {
+    /// Everything the ray flags ask for at the parameter point q (inside its
+    /// ranges), for `shape` placed by theta; t is left to the caller.
+    SurfaceInteraction3f at(const ParameterPoint &q, uint32_t ray_flags, const Theta &theta,
+                            const Options &opt, const Shape *shape, Mask active) const {
         // Only what the flags ask for (uv always: pdf_position reads it);
         // compute_all is for benchmarks that measure what this saves
         bool need_dn = opt.compute_all || has_flag(ray_flags, RayFlags::dNSdUV) ||
                        has_flag(ray_flags, RayFlags::dNGdUV);
         bool need_dp = need_dn || has_flag(ray_flags, RayFlags::dPdUV) ||
                        has_flag(ray_flags, RayFlags::ShadingFrame);  // built from dp_du
-        Ranges R = ranges_of(surface, active);
+        const Float &u = q.u, &v = q.v;
+        const UInt32 &surface = q.surface;
+        const Ranges &R = q.R;
+        WorldJets J = need_dn ? world_jets<2>(u, v, surface, theta, active)
+                              : world_jets<1>(u, v, surface, theta, active);
 
-        // prim_uv travels in single precision: rounding may carry it past the
-        // end of a range (float(pi) > pi), where F_u x F_v can turn around
-        u = dr::clip(u, R.u_lo, R.u_hi);
-        v = dr::clip(v, R.v_lo, R.v_hi);
-        WorldJets J = need_dn ? world_jets<2>(u, v, surface, M, active)
-                              : world_jets<1>(u, v, surface, M, active);
-
-        Vector3f N = normal_direction(u, v, surface, R, J, M, active);
+        Vector3f N = normal_direction(u, v, surface, R, J, theta, active);
         Float inv_len = dr::rcp(dr::norm(N));
         Normal3f n(N * inv_len);
         if (opt.flip_normals)
@@ -166,10 +185,33 @@ public:
         return si;
     }
 
+    /// The interaction at a hit of the detached search: t0 along the ray, at
+    /// the parameter point q. In *_ad_* variants, when the ray or theta carry
+    /// gradients, it is attached to them as the ray flags say (attached_hit);
+    /// otherwise, and in the other variants, nothing is computed beyond at().
+    SurfaceInteraction3f hit(const Ray3f &ray, const Float &t0, const ParameterPoint &q,
+                             uint32_t ray_flags, const Theta &theta, const Options &opt,
+                             const Shape *shape, Mask active) const {
+        if constexpr (dr::is_diff_v<Float>) {
+            if (theta.grad_enabled() || dr::grad_enabled(ray.o, ray.d))
+                return attached_hit(ray, t0, q, ray_flags, theta, opt, shape, active);
+        }
+        SurfaceInteraction3f si = at(q, ray_flags, theta, opt, shape, active);
+        si.t = dr::select(active, t0, dr::Infinity<Float>);
+        return si;
+    }
+
+    /// Mitsuba's differential_motion: the point of fixed uv moving with theta
+    /// (its value stays p).
+    Point3f motion(const Point2f &uv, const Point3f &p, const Theta &theta, Mask active) const {
+        ParameterPoint q = from_uv(dr::detach(uv), active);
+        return dr::replace_grad(p, world_jets<1>(q.u, q.v, q.surface, theta, active).p);
+    }
+
     /// F and its derivatives in world space, on the variant's own types.
     template <int Order>
     WorldJets world_jets(const Float &u, const Float &v, const UInt32 &surface,
-                         const AffineTransform4f &M, Mask active) const {
+                         const Theta &theta, Mask active) const {
         using J = vecsurf::Jet<Float, Order, vecsurf::DrMath<Float>>;
         J out[3];
         if (m_is_patches) {
@@ -199,14 +241,17 @@ public:
             for (size_t k = 0; k < surface_count(); ++k) {
                 const vecsurf::Program &program = (*m_surfaces)[k].program;
                 J o[3];
+                const Float *params = theta.constants.data();
                 if constexpr (dr::is_jit_v<Float>) {
                     std::vector<J> regs(program.size());
-                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o);
+                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o,
+                                                                     vecsurf::Pass::All, params);
                 } else {
                     if (surface_count() > 1 && surface != (uint32_t) k) continue;
                     thread_local std::vector<J> regs;  // no allocation per interaction
                     if (regs.size() < program.size()) regs.resize(program.size());
-                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o);
+                    vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o,
+                                                                     vecsurf::Pass::All, params);
                 }
                 if (k == 0) {
                     for (int a = 0; a < 3; ++a) out[a] = o[a];
@@ -225,6 +270,7 @@ public:
                 }
             }
         }
+        const AffineTransform4f &M = theta.to_world;
         WorldJets w;
         w.p = M * Point3f(out[0].v, out[1].v, out[2].v);
         w.fu = M * Vector3f(out[0].du, out[1].du, out[2].du);
@@ -244,26 +290,44 @@ public:
         return Point2f((Float(surface) + (u - R.u_min) / R.su) / count, (v - R.v_min) / R.sv);
     }
 
+    /// The point of `surface` at the fractions (su, sv) of its ranges, inside
+    /// them: single-precision rounding may carry u_min + su (u_max - u_min)
+    /// past the end of a range (float(pi) > pi), where F_u x F_v can turn around.
+    ParameterPoint point(const UInt32 &surface, const Float &su, const Float &sv,
+                         Mask active) const {
+        ParameterPoint q;
+        q.surface = surface;
+        q.R = ranges_of(surface, active);
+        q.u = dr::clip(q.R.u_min + su * q.R.su, q.R.u_lo, q.R.u_hi);
+        q.v = dr::clip(q.R.v_min + sv * q.R.sv, q.R.v_lo, q.R.v_hi);
+        return q;
+    }
+
     /// The inverse of to_uv, inside the parameter ranges.
     ParameterPoint from_uv(const Point2f &uv, Mask active) const {
         ScalarFloat n = (ScalarFloat) surface_count();
         Float x = dr::clip(uv.x(), 0.f, 1.f) * n;
-        ParameterPoint q;
-        q.surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
-        q.R = ranges_of(q.surface, active);
-        q.u = dr::clip(q.R.u_min + (x - Float(q.surface)) * q.R.su, q.R.u_lo, q.R.u_hi);
-        q.v = dr::clip(q.R.v_min + dr::clip(uv.y(), 0.f, 1.f) * q.R.sv, q.R.v_lo, q.R.v_hi);
-        return q;
+        UInt32 surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
+        return point(surface, x - Float(surface), dr::clip(uv.y(), 0.f, 1.f), active);
     }
 
-    /// F_u x F_v (not normalized); where it vanishes (a pole, a collapsed patch
-    /// edge), the one a hair inside the parameter rectangle: the limit normal.
+    /// F_u x F_v (not normalized); where it vanishes, the limit normal (see tangents).
     Vector3f normal_direction(const Float &u, const Float &v, const UInt32 &surface,
-                              const Ranges &R, const WorldJets &J, const AffineTransform4f &M,
+                              const Ranges &R, const WorldJets &J, const Theta &theta,
                               Mask active) const {
-        Vector3f N = dr::cross(J.fu, J.fv);
+        return tangents(u, v, surface, R, J, theta, active).N;
+    }
+
+    /// F_u, F_v and N = F_u x F_v from the jets J at (u, v); where N vanishes
+    /// (a pole, a collapsed patch edge), all three a hair inside the parameter
+    /// rectangle: N is then the limit normal, and (F_u, F_v) a chart that the
+    /// implicit step can invert.
+    Tangents tangents(const Float &u, const Float &v, const UInt32 &surface, const Ranges &R,
+                      const WorldJets &J, const Theta &theta, Mask active) const {
+        Tangents T{ J.fu, J.fv, dr::cross(J.fu, J.fv) };
         if (!m_has_singular)
-            return N;
+            return T;
+        const Vector3f &N = T.N;
         Float a2 = dr::squared_norm(J.fu), b2 = dr::squared_norm(J.fv);
         const ScalarFloat ratio2 = (ScalarFloat) (vecsurf::SingularRatio * vecsurf::SingularRatio),
                           length2 = (ScalarFloat) (vecsurf::SingularLengthFloat *
@@ -272,18 +336,77 @@ public:
                         dr::minimum(a2, b2) <= length2 * dr::maximum(a2, b2);
         if constexpr (!dr::is_jit_v<Float>) {
             if (dr::none(singular))
-                return N;  // one ray at a time: evaluate F again only at a pole
+                return T;  // one ray at a time: evaluate F again only at a pole
         }
         Float eps_u = (ScalarFloat) vecsurf::SingularNudge * R.su,
               eps_v = (ScalarFloat) vecsurf::SingularNudge * R.sv;
         Float cu = R.u_min + 0.5f * R.su, cv = R.v_min + 0.5f * R.sv;
         Float u2 = u + dr::select(u < cu, eps_u, -eps_u),
               v2 = v + dr::select(v < cv, eps_v, -eps_v);
-        WorldJets K = world_jets<1>(u2, v2, surface, M, active);
-        return dr::select(singular, dr::cross(K.fu, K.fv), N);
+        WorldJets K = world_jets<1>(u2, v2, surface, theta, active);
+        return { dr::select(singular, K.fu, T.fu), dr::select(singular, K.fv, T.fv),
+                 dr::select(singular, dr::cross(K.fu, K.fv), N) };
     }
 
 private:
+    /// Below this |cos| between the ray and the normal, a grazing hit's
+    /// derivatives are taken at it: large, never infinite.
+    static constexpr float MinCosine = 1e-6f;
+
+    /** The hit attached by implicit differentiation. The detached root
+        (t0, u0, v0) satisfies G = F(u0, v0; theta) - o - t0 d = 0; one Newton
+        step from it, with G on attached inputs, has the root's exact first
+        derivatives with respect to o, d and theta, and the values stay those
+        of the search (replace_grad). The step's matrix [d, -F_u, -F_v] is
+        detached: its own derivatives multiply G, which is zero at the root.
+        RayFlags as on Mitsuba's shapes: DetachShape drops theta's gradients
+        (the ray keeps its own); FollowShape glues the point to the surface:
+        (u, v) fixed, F moving with theta, t following the point. */
+    SurfaceInteraction3f attached_hit(const Ray3f &ray, const Float &t0, const ParameterPoint &q,
+                                      uint32_t ray_flags, const Theta &theta, const Options &opt,
+                                      const Shape *shape, Mask active) const {
+        AffineTransform4f M0 = dr::detach(theta.to_world);
+        std::vector<Float> c0;
+        for (const Float &c : theta.constants) c0.push_back(dr::detach(c));
+        const Theta fixed{ M0, c0 };
+        const Theta &th = has_flag(ray_flags, RayFlags::DetachShape) ? fixed : theta;
+
+        if (has_flag(ray_flags, RayFlags::FollowShape)) {
+            SurfaceInteraction3f si = at(q, ray_flags, th, opt, shape, active);
+            Float t = dr::replace_grad(t0, dr::norm(si.p - ray.o) / dr::norm(ray.d));
+            si.t = dr::select(active, t, dr::Infinity<Float>);
+            return si;
+        }
+
+        WorldJets J0 = world_jets<1>(q.u, q.v, q.surface, fixed, active);
+        Tangents T = tangents(q.u, q.v, q.surface, q.R, J0, fixed, active);
+        Vector3f d = dr::detach(ray.d);
+        Vector3f G = world_jets<1>(q.u, q.v, q.surface, th, active).p - ray.o - t0 * ray.d;
+
+        // dt along the normal (the limit normal at a pole): N.G / N.d
+        Float nd = dr::dot(T.N, d), floor = MinCosine * dr::norm(T.N) * dr::norm(d);
+        Float dt = dr::dot(T.N, G) / dr::select(dr::abs(nd) > floor, nd, dr::copysign(floor, nd));
+
+        // (du, dv) from the rest, in the tangent plane: F_u du + F_v dv = dt d - G,
+        // by the chart's normal equations (the chart a hair inside a pole is
+        // regular; the floor only keeps a fold, F_u || F_v, finite)
+        Vector3f w = dt * d - G;
+        Float a = dr::squared_norm(T.fu), b = dr::dot(T.fu, T.fv), c = dr::squared_norm(T.fv);
+        Float det = dr::maximum(dr::squared_norm(T.N), 1e-12f * a * c + dr::Smallest<Float>);
+        Float wu = dr::dot(T.fu, w), wv = dr::dot(T.fv, w);
+
+        ParameterPoint p = q;
+        p.u = dr::replace_grad(q.u, (c * wu - b * wv) / det);
+        p.v = dr::replace_grad(q.v, (a * wv - b * wu) / det);
+        Float t = dr::replace_grad(t0, dt);
+        SurfaceInteraction3f si = at(p, ray_flags, th, opt, shape, active);
+        // The point's derivatives from the ray itself: exact, and free of the
+        // chart, whose v is undefined at a pole
+        si.p = dr::replace_grad(si.p, ray(t));
+        si.t = dr::select(active, t, dr::Infinity<Float>);
+        return si;
+    }
+
     using FloatBuffer = DynamicBuffer<Float>;
     using Float64Buffer = DynamicBuffer<Float64>;
 

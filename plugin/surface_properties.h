@@ -28,6 +28,8 @@ inline const char *const *surface_parameter_names() {
 inline bool vecsurf_reserved(std::string_view name) {
     static const char *reserved[] = {
         "filename", "flip_normals", "to_world",
+        // read by Mitsuba's Shape itself
+        "silhouette_sampling_weight",
         // vectorsurface's classification tree
         "gamma", "min_distance", "max_depth", "neighbors", "split", "max_normal_angle",
         "max_samples", "accuracy_source", "compute_all", "traversal_only",
@@ -50,6 +52,15 @@ struct Figure {
     std::vector<vecsurf::Surface> surfaces;
     std::vector<std::array<std::string, 3>> expr;  ///< x, y, z of each expression surface
     std::string filename;                           ///< the patch file, if any
+    /// The named constants, shared by all surfaces: every program's parameters
+    std::vector<std::string> constant_names;
+
+    std::vector<double> constant_values() const {
+        return surfaces.empty() ? std::vector<double>() : surfaces[0].program.params;
+    }
+    void set_constant_values(const std::vector<double> &values) {
+        for (auto &s : surfaces) s.program.params = values;
+    }
 };
 
 /**
@@ -151,6 +162,7 @@ inline Figure read_figure(const Properties &props, const char *ClassName) {
 
     std::map<std::string, double> constants = { { "pi", dr::Pi<double> },
                                                  { "e", dr::E<double> } };
+    std::vector<std::pair<std::string, double>> parameters;
     for (auto &k : props) {
         std::string name(k.name());
         if (vecsurf_reserved(name) || (k.type() != PType::Float && k.type() != PType::Integer))
@@ -162,9 +174,10 @@ inline Figure read_figure(const Properties &props, const char *ClassName) {
                                                 : (double) k.template get<int64_t>();
         if (!std::isfinite(value))
             Throw("%s: the constant '%s' is not finite (%f)", ClassName, name, value);
-        constants[name] = value;
+        parameters.emplace_back(name, value);
+        fig.constant_names.push_back(name);
     }
-    vecsurf::Parser parser(constants);
+    vecsurf::Parser parser(constants, parameters);
     for (int k = 0;; ++k) {
         std::string suffix = k == 0 ? "" : std::to_string(k);
         if (k > 0 && !props.has_property("x" + suffix) && !props.has_property("y" + suffix) &&

@@ -10,6 +10,7 @@
 #include "area_sampling.h"
 #include "figure_interaction.h"
 #include "hit_encoding.h"
+#include "surface_bounds.h"
 #include "tree_builder.h"
 #include "tree_traversal.h"
 #include "surface_properties.h"
@@ -44,8 +45,9 @@ iteration solves o + t d = F(u, v).
 
  * - u_min, u_max, v_min, v_max
    - |float| or |string|
-   - The parameter ranges; a string holds a constant expression such as ``2*pi``.
-     (Default: 0 and 1 for both parameters)
+   - The parameter ranges; a string holds a constant expression such as ``2*pi``,
+     evaluated once, at load time, with the constants' values then: the ranges are
+     neither exposed nor differentiable. (Default: 0 and 1 for both parameters)
 
  * - x1, y1, z1, u_min1, ..., x2, ...
    - |string|
@@ -63,7 +65,12 @@ iteration solves o + t d = F(u, v).
 
  * - (any other name)
    - |float|
-   - A named constant usable in x, y, z and in the ranges (for example ``R``, ``r``).
+   - A named constant usable in x, y, z and in the ranges (for example ``R``, ``r``),
+     shared by all surfaces of a figure. The programs load it as a parameter: in
+     ``mi.traverse`` under its own name (``torus.R``), editable (the tree is rebuilt)
+     and differentiable. A power whose exponent holds one (``u^n``) is
+     ``exp(n log u)``, defined for u > 0; write a number for an exact integer power.
+   - |exposed|, |differentiable|, |discontinuous|
 
  * - gamma
    - |float|
@@ -132,8 +139,9 @@ iteration solves o + t d = F(u, v).
  * - to_world
    - |transform|
    - Object to world transformation: any affine map, non-uniform scales and shears
-     included. The tree is built in world space. (Default: none)
-   - |exposed|
+     included. The tree is built in world space (and again when it changes).
+     (Default: none)
+   - |exposed|, |differentiable|, |discontinuous|
 
 As an area light (``<emitter type="area"/>`` inside the shape) it works with every
 integrator: positions are sampled by area from a table of 64 x 64 parameter cells
@@ -158,7 +166,18 @@ front to back (``tree_traversal.h``) and runs the per-domain iteration in the le
 meets, until no box begins before the nearest root found. Direct calls
 (``shape.ray_intersect(ray)``, ``ray_test``, ``ray_intersect_preliminary``) walk the
 same tree in every variant and return the scene's hit. The ``cuda_*`` variants cannot
-trace it (see below).
+trace it (see below). ``bbox()`` is the surface's own bounds (each coordinate's
+extremes, by Newton's method from a grid); Embree reads the tree's conservative box.
+
+In the ``*_ad_*`` variants the interaction is attached to the AD graph: ``t``, ``p``,
+``n``, ``uv``, ``dp_du``, ``dp_dv``, ``dn_du``, ``dn_dv`` and the shading frame carry
+derivatives with respect to the ray, ``to_world`` and the named constants, by implicit
+differentiation at the root the (detached) search found; ``RayFlags::DetachShape``
+and ``FollowShape`` behave as on Mitsuba's shapes, and ``differential_motion`` moves
+the point of fixed ``uv``. Edits through ``mi.traverse`` rebuild the tree only when
+``to_world`` or a constant changed value; ``str(shape)`` counts the ``builds``. The
+silhouettes that projective integrators sample are not implemented yet
+(``docs/differentiable.md``).
 
 .. tabs::
     .. code-tab:: xml
@@ -178,7 +197,7 @@ template <typename Float, typename Spectrum>
 class VectorSurface final : public Shape<Float, Spectrum> {
 public:
     MI_IMPORT_BASE(Shape, m_to_world, m_is_instance, m_shape_type, initialize, mark_dirty,
-                   get_children_string)
+                   get_children_string, parameters_grad_enabled)
     MI_IMPORT_TYPES()
 
     using typename Base::ScalarSize;
@@ -187,14 +206,21 @@ public:
     /// Samples the default min_distance may use (see the parameter table).
     static constexpr uint64_t DefaultSampleBudget = 1ull << 21;
 
+    static constexpr const char *NotFinite =
+        "the surface is not finite everywhere on its parameter ranges: an expression is "
+        "undefined there (sqrt or log of a negative value, division by zero, ...). Restrict "
+        "u_min/u_max/v_min/v_max";
+
 private:
     using Ranges = typename FigureInteraction<Float, Spectrum>::Ranges;
     using ParameterPoint = typename FigureInteraction<Float, Spectrum>::ParameterPoint;
     using WorldJets = typename FigureInteraction<Float, Spectrum>::WorldJets;
+    using Theta = typename FigureInteraction<Float, Spectrum>::Theta;
 
     size_t surface_count() const { return m_figure.surfaces.size(); }
 
-public:
+    /// What F depends on besides (u, v), as the interaction reads it.
+    Theta theta() const { return { m_to_world.value(), m_constants }; }
 
 public:
 
@@ -210,6 +236,8 @@ public:
         m_options.compute_all = props.get<bool>("compute_all", false);
         m_traversal_only = props.get<bool>("traversal_only", false);
         m_figure = read_figure(props, "vectorsurface");
+        for (double c : m_figure.constant_values()) m_constants.push_back(Float((ScalarFloat) c));
+        for (Float &c : m_constants) dr::make_opaque(c);  // an edit must not recompile kernels
         read_tree_parameters(props);
         m_explicit_min_distance = props.has_property("min_distance");
         if (m_explicit_min_distance)
@@ -257,7 +285,7 @@ public:
         m_accuracy_source = props.get<std::string>("accuracy_source", "");
     }
 
-    /// Build the classification tree for the current to_world.
+    /// Build the classification tree for the current to_world and constants.
     void build() {
         std::vector<vecsurf::Surface> &surfaces = m_figure.surfaces;
         for (auto &s : surfaces) set_to_world(s, m_to_world.scalar());
@@ -272,6 +300,8 @@ public:
                 params.default_sample_budget = DefaultSampleBudget;  // derived, not asked for
             }
             m_tree = vecsurf::TreeBuilder(surfaces, params).build();
+            if (!vecsurf::SurfaceBounds::figure(surfaces, m_surface_bounds))
+                throw vecsurf::TreeError(NotFinite);
         } catch (const vecsurf::TreeError &e) {
             Throw("vectorsurface: %s", e.what());
         }
@@ -284,15 +314,14 @@ public:
         m_interaction.upload(surfaces);
         if (this->is_emitter())
             build_area_sampling();
+        m_built_to_world = m_to_world.scalar();
+        ++m_builds;
     }
 
     double bbox_diagonal_estimate() const {
         vecsurf::Vec3 lo, hi;
         if (!vecsurf::figure_bounds(m_figure.surfaces, lo, hi))
-            throw vecsurf::TreeError(
-                "the surface is not finite everywhere on its parameter ranges: an "
-                "expression is undefined there (sqrt or log of a negative value, "
-                "division by zero, ...). Restrict u_min/u_max/v_min/v_max");
+            throw vecsurf::TreeError(NotFinite);
         double d = vecsurf::norm(hi - lo);
         if (!(d > 0) || !std::isfinite(d))
             throw vecsurf::TreeError("the bounding box of the surface is degenerate or infinite");
@@ -304,20 +333,97 @@ public:
     /// emitter samples).
     int AreaCellsPerSide() const { return m_figure.surfaces.size() > 1 ? 16 : 64; }
 
+    /// to_world and every named constant, by its own name; both move the
+    /// surface and so its silhouettes (Discontinuous, as on Mitsuba's shapes).
     void traverse(TraversalCallback *cb) override {
         Base::traverse(cb);
-        cb->put("to_world", m_to_world, ParamFlags::NonDifferentiable);
+        const auto flags = ParamFlags::Differentiable | ParamFlags::Discontinuous;
+        cb->put("to_world", m_to_world, flags);
+        for (size_t k = 0; k < m_constants.size(); ++k)
+            cb->put(m_figure.constant_names[k], m_constants[k], flags);
     }
 
+    /// The tree is rebuilt only when the values of to_world or of a constant
+    /// differ from those it was built for (not for a BSDF, nor for a value
+    /// that only gained gradients). A value that makes the surface undefined
+    /// is refused with the error loading gives, and the shape keeps its
+    /// previous values.
     void parameters_changed(const std::vector<std::string> &keys) override {
-        if (keys.empty() || string::contains(keys, "to_world")) {
+        bool all = keys.empty();
+        std::vector<double> values = m_figure.constant_values(), previous = values;
+        bool changed = false;
+        for (size_t k = 0; k < m_constants.size(); ++k) {
+            if (!all && !string::contains(keys, m_figure.constant_names[k])) continue;
+            size_t width = dr::width(m_constants[k]);
+            if (width != 1) {
+                restore(previous);
+                Throw("vectorsurface: the constant '%s' must hold one value (it holds %zu); "
+                      "the shape keeps its previous values", m_figure.constant_names[k], width);
+            }
+            dr::make_opaque(m_constants[k]);
+            ScalarFloat x = scalar_value(m_constants[k]);
+            if (x != (ScalarFloat) values[k]) {
+                values[k] = (double) x;
+                changed = true;
+            }
+        }
+        if (all || string::contains(keys, "to_world")) {
+            m_to_world = m_to_world.value().update();
+            changed |= !same_matrix(m_to_world.scalar(), m_built_to_world);
+        }
+        if (changed) {
             if constexpr (dr::is_llvm_v<Float>)
                 dr::sync_thread();  // running kernels may still read the tree
-            m_to_world = m_to_world.value().update();
-            build();
+            m_figure.set_constant_values(values);
+            try {
+                build();
+            } catch (const std::exception &e) {
+                std::string what = e.what() + edit_string(previous, values);
+                restore(previous);
+                build();
+                throw std::runtime_error(what);
+            }
             mark_dirty();
         }
         Base::parameters_changed(keys);
+    }
+
+    bool parameters_grad_enabled() const override { return theta().grad_enabled(); }
+
+    /// Back to the values of the last tree built (an edit was refused).
+    void restore(const std::vector<double> &previous) {
+        m_figure.set_constant_values(previous);
+        for (size_t k = 0; k < m_constants.size(); ++k)
+            m_constants[k] = dr::opaque<Float>((ScalarFloat) previous[k]);
+        m_to_world = m_built_to_world;
+    }
+
+    /// What an edit that was refused had set, for the error message.
+    std::string edit_string(const std::vector<double> &previous,
+                            const std::vector<double> &values) const {
+        std::ostringstream oss;
+        oss << " (set through mi.traverse:";
+        for (size_t k = 0; k < values.size(); ++k)
+            if (values[k] != previous[k])
+                oss << " " << m_figure.constant_names[k] << " = " << values[k];
+        if (!same_matrix(m_to_world.scalar(), m_built_to_world))
+            oss << " to_world";
+        oss << "; the shape keeps its previous values)";
+        return oss.str();
+    }
+
+    static ScalarFloat scalar_value(const Float &x) {
+        if constexpr (dr::is_jit_v<Float>)
+            return dr::slice<ScalarFloat>(x);
+        else
+            return x;
+    }
+
+    static bool same_matrix(const ScalarAffineTransform4f &a, const ScalarAffineTransform4f &b) {
+        for (size_t r = 0; r < 4; ++r)
+            for (size_t c = 0; c < 4; ++c)
+                if (a.matrix(r, c) != b.matrix(r, c)) return false;
+        return true;
     }
 
     //! @}
@@ -337,12 +443,15 @@ public:
         return r;
     }
 
-    /// The bounds of every domain's box grown by the margin and met with the
-    /// bounds of its pieces: no root is accepted outside.
-    ScalarBoundingBox3f bbox() const override { return to_bbox(m_traversal->bounds()); }
+    /// The surface's own bounds (surface_bounds.h): what the scene's bounds
+    /// and Mitsuba's tests read.
+    ScalarBoundingBox3f bbox() const override { return to_bbox(m_surface_bounds); }
 
-    /// One primitive: the shape walks its own tree (tree_traversal.h).
-    ScalarBoundingBox3f bbox(ScalarIndex) const override { return bbox(); }
+    /// What Embree's bounds callback reads for the one primitive (the shape
+    /// walks its own tree, tree_traversal.h): conservative, the bounds of every
+    /// domain's box grown by the margin and met with the bounds of its pieces,
+    /// outside which no root is accepted.
+    ScalarBoundingBox3f bbox(ScalarIndex) const override { return to_bbox(m_traversal->bounds()); }
 
     ScalarSize primitive_count() const override { return 1; }
 
@@ -404,9 +513,8 @@ public:
         Float u = dr::clip(R.u_min + (Float(i) + dr::clip(sx, 0.f, 1.f)) * inv_c * R.su,
                            R.u_lo, R.u_hi),
               v = dr::clip(R.v_min + (Float(j) + sample.y()) * inv_c * R.sv, R.v_lo, R.v_hi);
-        const AffineTransform4f &M = m_to_world.value();
-        WorldJets J = m_interaction.template world_jets<1>(u, v, surface, M, active);
-        Vector3f N = m_interaction.normal_direction(u, v, surface, R, J, M, active);
+        WorldJets J = m_interaction.template world_jets<1>(u, v, surface, theta(), active);
+        Vector3f N = m_interaction.normal_direction(u, v, surface, R, J, theta(), active);
 
         PositionSample3f ps = dr::zeros<PositionSample3f>();
         ps.p = J.p;
@@ -426,7 +534,7 @@ public:
         require_area_sampling();
         ParameterPoint q = m_interaction.from_uv(ps.uv, active);
         Float cell_pmf = m_area_distr.eval_pmf_normalized(cell_of(q), active);
-        WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, m_to_world.value(), active);
+        WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, theta(), active);
         return dr::select(active, area_density(cell_pmf, q.R, J.fu, J.fv), 0.f);
     }
 
@@ -525,7 +633,6 @@ public:
                                                      uint32_t recursion_depth,
                                                      Mask active) const override {
         MI_MASK_ARGUMENT(active);
-        (void) ray;
         if (!m_is_instance && recursion_depth > 0)
             return dr::zeros<SurfaceInteraction3f>();
 
@@ -533,12 +640,18 @@ public:
         UInt32 surface;
         Float su, sv;
         m_encoding->decode(pi.prim_uv.x(), pi.prim_uv.y(), surface, su, sv);
-        Ranges R = m_interaction.ranges_of(surface, active);
-        SurfaceInteraction3f si = m_interaction.at(R.u_min + su * R.su, R.v_min + sv * R.sv,
-                                                   surface, ray_flags, m_to_world.value(),
-                                                   m_options, this, active);
-        si.t = dr::select(active, pi.t, dr::Infinity<Float>);
-        return si;
+        ParameterPoint q = m_interaction.point(surface, su, sv, active);
+        return m_interaction.hit(ray, pi.t, q, ray_flags, theta(), m_options, this, active);
+    }
+
+    /// The motion of the point of fixed uv with the shape's parameters (the
+    /// value stays si.p).
+    Point3f differential_motion(const SurfaceInteraction3f &si, Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        if constexpr (!dr::is_diff_v<Float>)
+            return si.p;
+        else
+            return m_interaction.motion(si.uv, si.p, theta(), active);
     }
 
     /// The point of the figure at `uv` in the same coordinates as `si.uv`:
@@ -546,15 +659,9 @@ public:
     SurfaceInteraction3f eval_parameterization(const Point2f &uv, uint32_t ray_flags,
                                                Mask active) const override {
         MI_MASK_ARGUMENT(active);
-        ScalarFloat n = (ScalarFloat) surface_count();
-        Float x = dr::clip(uv.x(), 0.f, 1.f) * n;
-        UInt32 surface = UInt32(dr::clip(dr::floor(x), 0.f, n - 1.f));
-        Ranges R = m_interaction.ranges_of(surface, active);
-        Float u = R.u_min + (x - Float(surface)) * R.su,
-              v = R.v_min + dr::clip(uv.y(), 0.f, 1.f) * R.sv;
+        ParameterPoint q = m_interaction.from_uv(uv, active);
         active &= dr::all((uv >= 0.f) && (uv <= 1.f));
-        SurfaceInteraction3f si = m_interaction.at(u, v, surface, ray_flags, m_to_world.value(),
-                                                   m_options, this, active);
+        SurfaceInteraction3f si = m_interaction.at(q, ray_flags, theta(), m_options, this, active);
         si.t = dr::select(active, Float(0.f), dr::Infinity<Float>);
         PreliminaryIntersection3f pi = dr::zeros<PreliminaryIntersection3f>();
         pi.shape = this;
@@ -623,6 +730,7 @@ public:
             << "  max_depth_leaves = " << s.max_depth_leaves << "," << std::endl
             << "  domains = " << m_tree.domains.size() << "," << std::endl
             << "  pieces = " << s.pieces << "," << std::endl
+            << "  builds = " << m_builds << "," << std::endl
             << "  build_time = " << s.build_seconds << " s (step " << s.stage_seconds[0]
             << ", sampling " << s.stage_seconds[1] << ", extrema " << s.stage_seconds[2]
             << ", octree " << s.stage_seconds[3] << ", pieces " << s.stage_seconds[4]
@@ -755,6 +863,10 @@ private:
     bool m_explicit_min_distance = false;
     std::string m_accuracy_source;  ///< where gamma and min_distance came from
     FigureInteraction<Float, Spectrum> m_interaction;  ///< the interaction at (u, v)
+    std::vector<Float> m_constants;  ///< the named constants, as mi.traverse shows them
+    ScalarAffineTransform4f m_built_to_world;  ///< the to_world the tree was built for
+    size_t m_builds = 0;  ///< trees built (str(shape): a BSDF edit does not rebuild)
+    vecsurf::Box m_surface_bounds;  ///< what bbox() reports
     typename FigureInteraction<Float, Spectrum>::Options m_options;
     bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)
 
