@@ -11,7 +11,8 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from conftest import TORUS, mi_rays, random_rays, run_python, torus_hits, torus_normal
+from conftest import (SPHERE, TORUS, mi_rays, random_rays, run_python, torus_hits,
+                      torus_normal)
 
 R0, r0 = TORUS["R"], TORUS["r"]
 
@@ -186,3 +187,30 @@ def test_undefined_value_is_refused():
     assert float(out["K"]) == 2.0
     assert float(out["T"]) == pytest.approx(5 - np.sqrt(2 - 0.01), rel=1e-6)
     assert "ALIVE" in r.stdout
+
+
+def test_gradients_at_poles_are_finite(variant_llvm):
+    """Rays through both poles of a vector sphere (from outside, and from the centre):
+    dt/da is -1, -1 and +1 (t = 3 - a, 3 - a, a), and the reverse-mode gradient of every
+    field of the interaction (v is undefined at a pole, so some are large) is finite."""
+    s = mi.load_dict(dict(SPHERE))
+    params = mi.traverse(s)
+    dr.enable_grad(params["a"])
+    params.update()
+
+    def pole_rays():
+        ray = mi.Ray3f(mi.Point3f(0, 0, [-3, 3, 0]), mi.Vector3f(0, 0, [1, -1, 1]))
+        dr.enable_grad(ray.o, ray.d)
+        return ray, s.ray_intersect(ray, mi.RayFlags.All | mi.RayFlags.dNGdUV)
+
+    ray, si = pole_rays()
+    dr.forward(params["a"])
+    assert np.allclose(dr.grad(si.t), [-1, -1, 1], atol=1e-5)
+
+    ray, si = pole_rays()
+    fields = [si.t, si.p, si.n, si.uv, si.dp_du, si.dp_dv, si.dn_du, si.dn_dv,
+              si.sh_frame.s, si.sh_frame.t]
+    loss = sum(dr.sum(f) if isinstance(f, mi.Float) else dr.sum(dr.sum(f)) for f in fields)
+    dr.backward(loss)
+    for g in (dr.grad(params["a"]), dr.grad(ray.o), dr.grad(ray.d)):
+        assert np.all(np.isfinite(np.array(g)))
