@@ -50,6 +50,7 @@ inline std::string tree_key(const std::vector<Surface> &surfaces, const TreePara
                 integer((int) in.op); integer(in.a); integer(in.b); integer(in.k); num(in.c);
             }
             for (uint32_t o : s.program.out) integer(o);
+            put(s.program.params.data(), s.program.params.size() * sizeof(double));
         }
         for (int k = 0; k < 16; ++k) {
             double a = (k * 0.618033988749895) - std::floor(k * 0.618033988749895),
