@@ -72,9 +72,10 @@ def torus_mesh(nu: int, nv: int, R: float = 1.0, r: float = 0.35, center=(0.0, 0
     return mesh
 
 
-def scene_with(shape, res: int, spp: int, origin=(0, -4.5, 2.2), shapes=None):
-    """The bench's stage (path depth 3, a point light, a constant sky, a floor)
-    with `shape`, or with the dict `shapes` of several, seen from `origin`."""
+def scene_with(shape, res: int, spp: int, origin=(0, -4.5, 2.2), shapes=None, floor=5.0):
+    """The bench's stage (path depth 3, a point light, a constant sky, a floor
+    of half-width `floor`) with `shape`, or with the dict `shapes` of several,
+    seen from `origin`."""
     import mitsuba as mi
 
     more = shapes if shapes is not None else {"shape": shape}
@@ -91,7 +92,7 @@ def scene_with(shape, res: int, spp: int, origin=(0, -4.5, 2.2), shapes=None):
         "light": {"type": "point", "position": [2, -3, 4], "intensity": {"type": "rgb", "value": 20}},
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.2}},
         "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1.05])
-                  @ mi.ScalarTransform4f().scale(10), "bsdf": {"type": "diffuse"}},
+                  @ mi.ScalarTransform4f().scale(floor), "bsdf": {"type": "diffuse"}},
         **more,
     })
 
@@ -335,8 +336,9 @@ def run(args) -> int:
 
     # Many tori side by side, seen from (0, -12, 8): one tree for all of them
     for n in (1, 4, 16):
-        pair(f"{n} vectorsurface tori", one(None, origin=(0, -12, 8), shapes=tori(n, TORUS)),
-             f"{n} mesh tori 4096 tris", one(None, origin=(0, -12, 8), shapes=tori(n)))
+        far = dict(origin=(0, -12, 8), floor=10.0)
+        pair(f"{n} vectorsurface tori", one(None, shapes=tori(n, TORUS), **far),
+             f"{n} mesh tori 4096 tris", one(None, shapes=tori(n), **far))
 
     # Trees: build (the first load: the cache shares later ones), memory
     print()
