@@ -540,6 +540,10 @@ void evaluate(const Program &program, const T &u, const T &v,
 #define A (*ap)
 #define B (*bp)
 #define R (*rp)
+    /* A computed goto leaves a scope without running its destructors (GCC):
+       handlers keep their temporaries inside a lambda, or on Dr.Jit types
+       every evaluation would leak its variables (and the recorded calls and
+       side effects they reference). */
     VECSURF_NEXT;
     {
             op_Const: R = J::constant(T(IN.c)); VECSURF_NEXT;
@@ -561,7 +565,7 @@ void evaluate(const Program &program, const T &u, const T &v,
                 R.v = -A.v; R.du = -A.du; R.dv = -A.dv;
                 if constexpr (Order == 2) { R.uu = -A.uu; R.uv = -A.uv; R.vv = -A.vv; }
                 VECSURF_NEXT;
-            op_Mul: {
+            op_Mul: [&] {
                 J t;
                 t.v = A.v * B.v;
                 t.du = A.du * B.v + A.v * B.du;
@@ -572,24 +576,24 @@ void evaluate(const Program &program, const T &u, const T &v,
                     t.vv = A.vv * B.v + two * A.dv * B.dv + A.v * B.vv;
                 }
                 R = t;
-                VECSURF_NEXT;
-            }
-            op_Div: {
+            }();
+            VECSURF_NEXT;
+            op_Div: [&] {
                 T ib = one / B.v;
                 T q = A.v * ib;
                 R = J::chain2(A, B, q, ib, -q * ib, zero, -ib * ib, two * q * ib * ib);
-                VECSURF_NEXT;
-            }
-            op_PowInt: {
+            }();
+            VECSURF_NEXT;
+            op_PowInt: [&] {
                 int k = IN.k;
                 T f = pow_int(A.v, k);
                 T f1 = k == 0 ? zero : T((double) k) * pow_int(A.v, k - 1);
                 T f2 = (k == 0 || k == 1) ? zero
                                           : T((double) k * (k - 1)) * pow_int(A.v, k - 2);
                 R = J::chain(A, f, f1, f2);
-                VECSURF_NEXT;
-            }
-            op_Pow: {
+            }();
+            VECSURF_NEXT;
+            op_Pow: [&] {
                 // A^B = exp(B log A), defined for A > 0
                 T la = M::log(A.v), f = M::exp(B.v * la);
                 T ia = one / A.v;
@@ -598,84 +602,85 @@ void evaluate(const Program &program, const T &u, const T &v,
                 T fab = f * ia * (one + B.v * la);
                 T fbb = f * la * la;
                 R = J::chain2(A, B, f, fa, fb, faa, fab, fbb);
-                VECSURF_NEXT;
-            }
+            }();
+            VECSURF_NEXT;
             op_Sin:
-            op_Cos: {
+            op_Cos:
                 if (IN.by_partner) VECSURF_NEXT;  // written by its partner already
-                T s, c;
-                M::sincos(A.v, s, c);
-                J js = J::chain(A, s, c, -s), jc = J::chain(A, c, -s, -c);
-                bool is_sin = IN.op == Op::Sin;
-                R = is_sin ? js : jc;
-                if (IN.partner >= 0) regs[IN.partner] = is_sin ? jc : js;
-                VECSURF_NEXT;
-            }
-            op_Tan: {
+                [&] {
+                    T s, c;
+                    M::sincos(A.v, s, c);
+                    J js = J::chain(A, s, c, -s), jc = J::chain(A, c, -s, -c);
+                    bool is_sin = IN.op == Op::Sin;
+                    R = is_sin ? js : jc;
+                    if (IN.partner >= 0) regs[IN.partner] = is_sin ? jc : js;
+                }();
+            VECSURF_NEXT;
+            op_Tan: [&] {
                 T t = M::tan(A.v), s2 = one + t * t;
                 R = J::chain(A, t, s2, two * t * s2);
-                VECSURF_NEXT;
-            }
-            op_Asin: {
+            }();
+            VECSURF_NEXT;
+            op_Asin: [&] {
                 T q = one / M::sqrt(one - A.v * A.v);
                 R = J::chain(A, M::asin(A.v), q, A.v * q * q * q);
-                VECSURF_NEXT;
-            }
-            op_Acos: {
+            }();
+            VECSURF_NEXT;
+            op_Acos: [&] {
                 T q = one / M::sqrt(one - A.v * A.v);
                 R = J::chain(A, M::acos(A.v), -q, -A.v * q * q * q);
-                VECSURF_NEXT;
-            }
-            op_Atan: {
+            }();
+            VECSURF_NEXT;
+            op_Atan: [&] {
                 T q = one / (one + A.v * A.v);
                 R = J::chain(A, M::atan(A.v), q, -two * A.v * q * q);
-                VECSURF_NEXT;
-            }
-            op_Atan2: {
+            }();
+            VECSURF_NEXT;
+            op_Atan2: [&] {
                 // f(y = A, x = B)
                 T r2 = A.v * A.v + B.v * B.v, ir2 = one / r2, ir4 = ir2 * ir2;
                 R = J::chain2(A, B, M::atan2(A.v, B.v), B.v * ir2, -A.v * ir2,
                               -two * A.v * B.v * ir4, (A.v * A.v - B.v * B.v) * ir4,
                               two * A.v * B.v * ir4);
-                VECSURF_NEXT;
-            }
-            op_Sinh: {
+            }();
+            VECSURF_NEXT;
+            op_Sinh: [&] {
                 T s = M::sinh(A.v), c = M::cosh(A.v);
                 R = J::chain(A, s, c, s);
-                VECSURF_NEXT;
-            }
-            op_Cosh: {
+            }();
+            VECSURF_NEXT;
+            op_Cosh: [&] {
                 T s = M::sinh(A.v), c = M::cosh(A.v);
                 R = J::chain(A, c, s, c);
-                VECSURF_NEXT;
-            }
-            op_Tanh: {
+            }();
+            VECSURF_NEXT;
+            op_Tanh: [&] {
                 T t = M::tanh(A.v), s2 = one - t * t;
                 R = J::chain(A, t, s2, -two * t * s2);
-                VECSURF_NEXT;
-            }
-            op_Exp: {
+            }();
+            VECSURF_NEXT;
+            op_Exp: [&] {
                 T e = M::exp(A.v);
                 R = J::chain(A, e, e, e);
-                VECSURF_NEXT;
-            }
-            op_Log: {
+            }();
+            VECSURF_NEXT;
+            op_Log: [&] {
                 T ia = one / A.v;
                 R = J::chain(A, M::log(A.v), ia, -ia * ia);
-                VECSURF_NEXT;
-            }
-            op_Sqrt: {
+            }();
+            VECSURF_NEXT;
+            op_Sqrt: [&] {
                 T s = M::sqrt(A.v), h = T(0.5) / s;
                 R = J::chain(A, s, h, -h / (two * A.v));
-                VECSURF_NEXT;
-            }
-            op_Abs: {
+            }();
+            VECSURF_NEXT;
+            op_Abs: [&] {
                 T sg = M::sign(A.v);
                 R = J::chain(A, M::abs(A.v), sg, zero);
-                VECSURF_NEXT;
-            }
+            }();
+            VECSURF_NEXT;
             op_Min:
-            op_Max: {
+            op_Max: [&] {
                 // pick the jet of the smaller (larger) operand, component-wise
                 bool is_min = IN.op == Op::Min;
                 const T &lhs = is_min ? A.v : B.v, &rhs = is_min ? B.v : A.v;
@@ -689,8 +694,8 @@ void evaluate(const Program &program, const T &u, const T &v,
                     t.vv = M::select_lt(lhs, rhs, A.vv, B.vv);
                 }
                 R = t;
-                VECSURF_NEXT;
-            }
+            }();
+            VECSURF_NEXT;
     }
 done:
 #undef in

@@ -3,6 +3,8 @@ derivatives of the hit by implicit differentiation against central differences o
 closed forms, forward against reverse mode, edits that rebuild the tree (and
 those that must not), and values that make the surface undefined."""
 
+import subprocess
+import sys
 import textwrap
 
 import numpy as np
@@ -214,3 +216,60 @@ def test_gradients_at_poles_are_finite(variant_llvm):
     dr.backward(loss)
     for g in (dr.grad(params["a"]), dr.grad(ray.o), dr.grad(ray.d)):
         assert np.all(np.isfinite(np.array(g)))
+
+
+def live_variables(capfd):
+    """How many Dr.Jit variables are alive (dr.whos lists one per line)."""
+    import gc
+    gc.collect()
+    capfd.readouterr()
+    dr.whos()
+    return sum(1 for line in capfd.readouterr().out.splitlines() if line.strip()[:1].isdigit())
+
+
+def test_interaction_leaks_no_variables(variant_llvm, capfd):
+    """An interaction leaves no Dr.Jit variable behind: the expression programs'
+    temporaries are freed (a computed goto skips destructors, so the threaded
+    evaluator used to keep ~144 per call, and with them the recorded calls)."""
+    scene = mi.load_dict({"type": "scene", "torus": dict(TORUS)})
+    o, d = oblique_torus_rays(100, seed=14)
+    ray = mi_rays(o, d)
+    dr.eval(ray)
+    before = live_variables(capfd)
+    for flags in (mi.RayFlags.All, mi.RayFlags.All | mi.RayFlags.dNGdUV):
+        si = scene.ray_intersect(ray, flags, True)
+        dr.eval(si)
+        del si
+    assert live_variables(capfd) - before == 0
+
+
+@pytest.mark.parametrize("integrator", ["prb", "prb_projective"])
+def test_symbolic_loops_differentiate_the_surface(integrator):
+    """prb and prb_projective (symbolic loops) give d(mean image)/dR of the torus;
+    the same estimator with evaluated loops (dr.JitFlag.SymbolicLoops off) is the
+    reference: equal to 1e-5 relative (measured: identical)."""
+    code = textwrap.dedent(f"""
+        import sys, drjit as dr, mitsuba as mi, vecsurf
+        from vecsurf.truth import TORUS
+        mi.set_variant("llvm_ad_rgb")
+        dr.set_flag(dr.JitFlag.SymbolicLoops, sys.argv[1] == "symbolic")
+        scene = mi.load_dict({{"type": "scene",
+            "integrator": {{"type": "{integrator}", "max_depth": 3}},
+            "sensor": {{"type": "perspective", "fov": 40,
+                "to_world": mi.ScalarTransform4f().look_at([0, -5, 2], [0, 0, 0], [0, 0, 1]),
+                "film": {{"type": "hdrfilm", "width": 16, "height": 16,
+                          "rfilter": {{"type": "box"}}, "sample_border": True}}}},
+            "emitter": {{"type": "constant"}}, "torus": dict(TORUS)}})
+        params = mi.traverse(scene)
+        dr.enable_grad(params["torus.R"]); params.update()
+        dr.backward(dr.mean(mi.render(scene, params, spp=4)))
+        print("GRAD", dr.grad(params["torus.R"])[0])
+    """)
+    grads = []
+    for mode in ("symbolic", "evaluated"):
+        r = subprocess.run([sys.executable, "-c", code, mode], capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        grads.append(float(r.stdout.split("GRAD")[1]))
+    assert np.isfinite(grads[0]) and abs(grads[0]) > 1e-4
+    assert abs(grads[0] - grads[1]) <= 1e-5 * abs(grads[1])
