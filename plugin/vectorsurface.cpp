@@ -10,6 +10,7 @@
 #include "area_sampling.h"
 #include "figure_interaction.h"
 #include "hit_encoding.h"
+#include "silhouette.h"
 #include "surface_bounds.h"
 #include "tree_cache.h"
 #include "surface_properties.h"
@@ -147,8 +148,9 @@ As an area light (``<emitter type="area"/>`` inside the shape) it works with eve
 integrator: positions are sampled by area from a table of 64 x 64 parameter cells
 weighted by their areas (the cells ``surface_area()`` integrates), uniform in (u, v)
 inside a cell; ``pdf_position`` reads ``uv``, which every interaction fills; a
-textured radiance samples through ``eval_parameterization``. Only a shape with an
-emitter builds the table; ``str(shape)`` says whether it has one.
+textured radiance samples through ``eval_parameterization``. The same table places the
+points of interior silhouettes (below); ``str(shape)`` says whether the shape samples
+positions.
 
 The preliminary hit carries the surface and its (u, v) in ``prim_uv``, as fixed-point
 numbers (see ``hit_encoding.h``: read ``si.uv`` and ``si.prim_index`` instead); ``uv`` is (u, v) mapped to [0, 1]^2, ``n`` is
@@ -175,9 +177,17 @@ derivatives with respect to the ray, ``to_world`` and the named constants, by im
 differentiation at the root the (detached) search found; ``RayFlags::DetachShape``
 and ``FollowShape`` behave as on Mitsuba's shapes, and ``differential_motion`` moves
 the point of fixed ``uv``. Edits through ``mi.traverse`` rebuild the tree only when
-``to_world`` or a constant changed value; ``str(shape)`` counts the ``builds``. The
-silhouettes that projective integrators sample are not implemented yet
-(``docs/differentiable.md``).
+``to_world`` or a constant changed value; ``str(shape)`` counts the ``builds``.
+
+For the projective integrators (``direct_projective``, ``prb_projective``) the shape
+hands out its silhouettes (``silhouette.h``): interior ones, where a ray grazes the
+surface (points by area, directions in the tangent plane, the normal curvature as the
+local term), and perimeter ones along the edges of a parameter rectangle that are
+neither wrapped, nor collapsed, nor shared with another surface of the figure. Seen
+from the camera, ``precompute_silhouette`` finds the contour n . (F - V) = 0 as chords
+on a 128 x 128 grid of each surface's parameters (fewer per surface for a figure), and
+``sample_precomputed_silhouette`` carries a point of a chord onto the contour, with the
+exact density per unit length. ``str(shape)`` says which kinds it has.
 
 .. tabs::
     .. code-tab:: xml
@@ -196,8 +206,8 @@ silhouettes that projective integrators sample are not implemented yet
 template <typename Float, typename Spectrum>
 class VectorSurface final : public Shape<Float, Spectrum> {
 public:
-    MI_IMPORT_BASE(Shape, m_to_world, m_is_instance, m_shape_type, initialize, mark_dirty,
-                   get_children_string, parameters_grad_enabled)
+    MI_IMPORT_BASE(Shape, m_to_world, m_is_instance, m_shape_type, m_discontinuity_types,
+                   initialize, mark_dirty, get_children_string, parameters_grad_enabled)
     MI_IMPORT_TYPES()
 
     using typename Base::ScalarSize;
@@ -216,6 +226,7 @@ private:
     using ParameterPoint = typename FigureInteraction<Float, Spectrum>::ParameterPoint;
     using WorldJets = typename FigureInteraction<Float, Spectrum>::WorldJets;
     using Theta = typename FigureInteraction<Float, Spectrum>::Theta;
+    using Silhouettes = FigureSilhouettes<Float, Spectrum>;
 
     size_t surface_count() const { return m_figure.surfaces.size(); }
     const vecsurf::Tree &tree() const { return m_shared->tree; }
@@ -323,8 +334,9 @@ public:
         m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
         m_surface_area = m_area_cells.total;
         m_interaction.upload(surfaces);
-        if (this->is_emitter())
-            build_area_sampling();
+        m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
+        m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);
+        m_discontinuity_types = m_silhouettes.types();
         m_built_to_world = m_to_world.scalar();
         ++m_builds;
     }
@@ -480,36 +492,8 @@ public:
     //! @{ \name Sampling positions (area emitters)
     // =============================================================
 
-    /// The table of parameter cells by area; only a shape with an emitter builds it.
-    void build_area_sampling() {
-        std::vector<ScalarFloat> pmf(m_area_cells.area.begin(), m_area_cells.area.end());
-        m_area_distr = DiscreteDistribution<Float>(pmf.data(), pmf.size());
-    }
-
-    /// Index of the cell that holds parameter point q: surface k's cells come
-    /// after those of surfaces 0 .. k-1, row by row along u.
-    UInt32 cell_of(const ParameterPoint &q) const {
-        const int C = m_area_cells.per_side;
-        auto index = [&](const Float &x, const Float &lo, const Float &size) {
-            return UInt32(dr::clip(dr::floor2int<Int32>((x - lo) / size * (ScalarFloat) C), 0,
-                                   C - 1));
-        };
-        return q.surface * (uint32_t) (C * C) + index(q.u, q.R.u_min, q.R.su) * (uint32_t) C +
-               index(q.v, q.R.v_min, q.R.sv);
-    }
-
-    /// Density by area at F(u, v): the cell's probability spread uniformly over
-    /// its (u, v) rectangle, divided by the area element |F_u x F_v|.
-    Float area_density(const Float &cell_pmf, const Ranges &R, const Vector3f &fu,
-                       const Vector3f &fv) const {
-        ScalarFloat inv_cells = 1.f / (ScalarFloat) (m_area_cells.per_side * m_area_cells.per_side);
-        Float jacobian = dr::norm(dr::cross(fu, fv)) * R.su * R.sv * inv_cells;
-        // At a pole the element vanishes: no finite density, and no sample lands there
-        return dr::select(jacobian > 0.f, cell_pmf / jacobian, 0.f);
-    }
-
     void require_area_sampling() const {
-        if (m_area_distr.empty())
+        if (!this->is_emitter())
             Throw("vectorsurface: positions are sampled only on a shape that carries an "
                   "emitter (<emitter type=\"area\"/> inside the shape)");
     }
@@ -518,26 +502,18 @@ public:
                                      Mask active) const override {
         MI_MASK_ARGUMENT(active);
         require_area_sampling();
-        const uint32_t C = (uint32_t) m_area_cells.per_side;
-        auto [cell, sx, cell_pmf] = m_area_distr.sample_reuse_pmf(sample.x(), active);
-        UInt32 surface = cell / (C * C), rest = cell - surface * (C * C);
-        UInt32 i = rest / C, j = rest - i * C;
-        Ranges R = m_interaction.ranges_of(surface, active);
-        ScalarFloat inv_c = 1.f / (ScalarFloat) C;
-        Float u = dr::clip(R.u_min + (Float(i) + dr::clip(sx, 0.f, 1.f)) * inv_c * R.su,
-                           R.u_lo, R.u_hi),
-              v = dr::clip(R.v_min + (Float(j) + sample.y()) * inv_c * R.sv, R.v_lo, R.v_hi);
-        WorldJets J = m_interaction.template world_jets<1>(u, v, surface, theta(), active);
-        Vector3f N = m_interaction.normal_direction(u, v, surface, R, J, theta(), active);
+        auto [q, cell_pmf] = m_area_sampler.sample(m_interaction, sample, active);
+        WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, theta(), active);
+        Vector3f N = m_interaction.normal_direction(q.u, q.v, q.surface, q.R, J, theta(), active);
 
         PositionSample3f ps = dr::zeros<PositionSample3f>();
         ps.p = J.p;
         ps.n = Normal3f(N * dr::rcp(dr::norm(N)));
         if (m_options.flip_normals)
             ps.n = -ps.n;
-        ps.uv = m_interaction.to_uv(u, v, surface, R);
+        ps.uv = m_interaction.to_uv(q.u, q.v, q.surface, q.R);
         ps.time = time;
-        ps.pdf = area_density(cell_pmf, R, J.fu, J.fv);
+        ps.pdf = m_area_sampler.density(cell_pmf, q, J.fu, J.fv);
         ps.delta = false;
         return ps;
     }
@@ -547,9 +523,46 @@ public:
         MI_MASK_ARGUMENT(active);
         require_area_sampling();
         ParameterPoint q = m_interaction.from_uv(ps.uv, active);
-        Float cell_pmf = m_area_distr.eval_pmf_normalized(cell_of(q), active);
+        Float cell_pmf = m_area_sampler.cell_pmf(q, active);
         WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, theta(), active);
-        return dr::select(active, area_density(cell_pmf, q.R, J.fu, J.fv), 0.f);
+        return dr::select(active, m_area_sampler.density(cell_pmf, q, J.fu, J.fv), 0.f);
+    }
+
+    //! @}
+    // =============================================================
+
+    // =============================================================
+    //! @{ \name Silhouettes (projective integrators, silhouette.h)
+    // =============================================================
+
+    SilhouetteSample3f sample_silhouette(const Point3f &sample, uint32_t flags,
+                                         Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        return m_silhouettes.sample(sample, flags, theta(), this, active);
+    }
+
+    Point3f invert_silhouette_sample(const SilhouetteSample3f &ss, Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        return m_silhouettes.invert(ss, theta(), active);
+    }
+
+    SilhouetteSample3f primitive_silhouette_projection(const Point3f &viewpoint,
+                                                       const SurfaceInteraction3f &si,
+                                                       uint32_t flags, Float /* sample */,
+                                                       Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        return m_silhouettes.project(viewpoint, si, flags, theta(), this, active);
+    }
+
+    std::tuple<DynamicBuffer<UInt32>, DynamicBuffer<Float>>
+    precompute_silhouette(const ScalarPoint3f &viewpoint) const override {
+        return m_silhouettes.precompute(viewpoint);
+    }
+
+    SilhouetteSample3f sample_precomputed_silhouette(const Point3f &viewpoint, UInt32 index,
+                                                     Float sample, Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        return m_silhouettes.sample_precomputed(viewpoint, index, sample, theta(), this, active);
     }
 
     //! @}
@@ -643,11 +656,20 @@ public:
         if (!m_is_instance && recursion_depth > 0)
             return dr::zeros<SurfaceInteraction3f>();
 
-        // prim_uv carries the surface and its (u, v) (hit_encoding.h)
+        // prim_uv carries the surface and its (u, v) (hit_encoding.h), or the
+        // shape's uv for the point of a silhouette sample (silhouette.h)
         UInt32 surface;
         Float su, sv;
         m_encoding->decode(pi.prim_uv.x(), pi.prim_uv.y(), surface, su, sv);
         ParameterPoint q = m_interaction.point(surface, su, sv, active);
+        Mask uv_form = (pi.prim_index & Silhouettes::UVPrimIndex) != 0u;
+        if (dr::any_or<true>(uv_form)) {
+            ParameterPoint p = m_interaction.from_uv(pi.prim_uv, active);
+            q.u = dr::select(uv_form, p.u, q.u);
+            q.v = dr::select(uv_form, p.v, q.v);
+            q.surface = dr::select(uv_form, p.surface, q.surface);
+            q.R = m_interaction.ranges_of(q.surface, active);
+        }
         return m_interaction.hit(ray, pi.t, q, ray_flags, theta(), m_options, this, active);
     }
 
@@ -747,9 +769,14 @@ public:
             << "  tree_shared_by = " << m_shared.use_count() << "," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
             << "  area_sampling = "
-            << (m_area_distr.empty() ? std::string("none (not an emitter)")
-                                     : "table of " + std::to_string(m_area_distr.size()) +
+            << (!this->is_emitter() ? std::string("none (not an emitter)")
+                                    : "table of " + std::to_string(m_area_sampler.size()) +
                                            " parameter cells")
+            << "," << std::endl
+            << "  silhouettes = interior"
+            << (m_silhouettes.piece_count()
+                    ? ", perimeter (" + std::to_string(m_silhouettes.piece_count()) + " edge pieces)"
+                    : std::string())
             << "," << std::endl
 #if defined(VECSURF_COUNTERS)
             << "  counters = packets " << vecsurf::counters.packets << " lanes "
@@ -866,7 +893,8 @@ private:
     std::unique_ptr<vecsurf::HitEncoding> m_encoding;
     double m_surface_area = 0;
     vecsurf::AreaCells m_area_cells;
-    DiscreteDistribution<Float> m_area_distr;  ///< empty unless the shape emits
+    AreaSampler<Float, Spectrum> m_area_sampler;  ///< the parameter cells by area
+    Silhouettes m_silhouettes;  ///< what the projective integrators sample
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;
     std::string m_accuracy_source;  ///< where gamma and min_distance came from
