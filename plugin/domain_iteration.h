@@ -155,6 +155,7 @@ public:
         double len_d;       ///< |d|
         double inv_dd;      ///< 1 / |d|^2
         double separation;  ///< two roots closer than this along the ray are one
+        double origin_zone; ///< a root nearer than this along the ray is the origin's own surface
     };
 
     PreparedRay prepare(const RayD &r) const {
@@ -171,6 +172,8 @@ public:
         p.e1 = Vec3(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x);
         p.e2 = Vec3(b, sign + n.y * n.y * a, -n.y);
         p.separation = 1e-7 * m_tree.scale * inv_len;
+        // Mitsuba spawns rays 1e-6 to 1e-4 (relative) off the surface they leave
+        p.origin_zone = 1e-4 * m_tree.scale * inv_len;
         return p;
     }
 
@@ -400,6 +403,8 @@ private:
         Vec3 p;                 // the last point evaluated (or its linearization)
         double ue = u, ve = v;  // where p was evaluated
         double g = 0.0, g_best = std::numeric_limits<double>::infinity(), worse = 0.0;
+        double t_last = std::numeric_limits<double>::quiet_NaN(), dt_last = t_last;
+        int linear_steps = 0;  // steps in a row that closed in on a tangency linearly
         bool converged = false, elsewhere = false, diverged = false, settled = false;
         for (int it = 0; it < MaxNewtonSteps; ++it) {
             VECSURF_COUNT(evals);
@@ -414,12 +419,16 @@ private:
             double g1 = dot(pr.e1, w), g2 = dot(pr.e2, w);
             g = std::sqrt(g1 * g1 + g2 * g2);
             // A miss: the residual stops falling (Newton converges monotonically
-            // near a root; away from one it wanders)
-            if (g < g_best) {
+            // near a root; away from one it wanders). A fall of less than a
+            // tenth is no progress: a ray passing a hair off the surface has
+            // the residual hover at that distance
+            bool stalled = !(g < 0.9 * g_best);
+            if (!stalled) {
                 g_best = g;
                 worse = 0.0;
-            } else if (++worse >= patience) {
-                break;
+            } else {
+                g_best = std::min(g_best, g);
+                if (++worse >= patience) break;
             }
             double j11 = dot(pr.e1, fx), j12 = dot(pr.e1, fy), j21 = dot(pr.e2, fx),
                    j22 = dot(pr.e2, fy);
@@ -428,6 +437,10 @@ private:
             double inv_det = 1.0 / det;
             double dx = (j12 * g2 - j22 * g1) * inv_det, dy = (j21 * g1 - j11 * g2) * inv_det;
             double step = std::abs(dx) * norm(fx) + std::abs(dy) * norm(fy);
+            // Stalled at a near tangency: the residual no longer falls while
+            // the Jacobian, nearly singular, asks for steps far larger than
+            // it: the ray passes a hair off the surface here
+            if (stalled && step > 100.0 * g) break;
             double nx = x + dx, ny = y + dy;
             chart.clamp(nx, ny);
             bool free = nx == x + dx && ny == y + dy;
@@ -455,6 +468,28 @@ private:
                     settled = off_ray;
                     break;
                 }
+            }
+            if (!unique && free) {
+                /* Within the cone of tangency Newton may close in on a tangency
+                   only linearly (the Jacobian turns singular there), about
+                   halving its error per step: a ray spawned from the surface
+                   in a grazing direction, or one passing a hair off it. Where
+                   the root it closes in on (extrapolated from three such
+                   steps) lies at the ray's origin or behind it, no root in
+                   range follows: stop. */
+                double t1 = dot(e.p + fx * dx + fy * dy - r.o, r.d) * pr.inv_dd;
+                double dt = t1 - t_last, ratio = dt / dt_last;
+                bool linear = ratio >= 0.25 && ratio <= 0.75;
+                linear_steps = linear ? linear_steps + 1 : 0;
+                if (linear_steps >= 2) {
+                    double t_limit = t1 + dt * ratio / (1.0 - ratio);
+                    if (t_limit < pr.origin_zone) {
+                        VECSURF_COUNT(beyond);
+                        break;
+                    }
+                }
+                dt_last = dt;
+                t_last = t1;
             }
             if (nx == x && ny == y) break;  // pinned at the border, no progress
             x = nx;

@@ -1,0 +1,121 @@
+"""Image gradients with Mitsuba's `direct_projective`: the derivative of a rendered
+image with respect to a vector surface's constant (a torus's R) and to its
+translation (a sphere's), primary visibility included, against central
+differences of renders; the built-in `sphere` in the same scene as the reference
+for what Mitsuba itself achieves.
+
+Each gradient is rendered as K independent estimates (seeds): the spread of their
+sums measures the noise, and the sums of AD and of the finite differences must
+agree within it. The scenes are lit by a `constant` background only: with a floor
+and its shadows the indirect visibility (`sppi`) would need far more samples than a
+test affords (docs/differentiable.md says why).
+"""
+
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+from conftest import SPHERE, TORUS
+
+SIZE = 48       # pixels per side
+SPP = 64        # per AD estimate (continuous and primary-silhouette samples)
+K = 4           # AD estimates
+FD_SPP = 512    # per finite-difference render
+H = 0.02        # finite-difference step
+
+
+def scene_with(shape, eye, up):
+    shape = dict(shape, bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.4, 0.2]}})
+    return mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "direct_projective", "sppc": SPP, "sppp": SPP, "sppi": 0},
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(eye, [0, 0, 0], up),
+                   "film": {"type": "hdrfilm", "width": SIZE, "height": SIZE, "pixel_format": "rgb",
+                            "rfilter": {"type": "box"}, "sample_border": True},
+                   "sampler": {"type": "independent", "sample_count": SPP}},
+        "emitter": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
+        "shape": shape,
+    })
+
+
+def gradient_images(scene, set_theta):
+    """K forward-mode estimates of d(image)/d(theta) at theta = 0 (grey, per pixel)."""
+    params = mi.traverse(scene)
+    out = []
+    for k in range(K):
+        theta = mi.Float(0.0)
+        dr.enable_grad(theta)
+        set_theta(params, theta)
+        image = mi.render(scene, params, spp=SPP, seed=10 + k)
+        dr.forward(theta)
+        out.append(np.array(dr.grad(image), dtype=np.float64).mean(-1))
+    set_theta(params, 0.0)
+    return np.stack(out)
+
+
+def central_differences(scene, set_theta, seeds=(1, 2)):
+    """Two estimates (seeds) of (I(h) - I(-h)) / 2h, each side with the same seed."""
+    params = mi.traverse(scene)
+    out = []
+    for seed in seeds:
+        sides = []
+        for x in (H, -H):
+            set_theta(params, x)
+            sides.append(np.array(mi.render(scene, params, spp=FD_SPP, seed=seed), dtype=np.float64).mean(-1))
+        out.append((sides[0] - sides[1]) / (2 * H))
+    set_theta(params, 0.0)
+    return np.stack(out)
+
+
+def compare(ad, fd):
+    """Sums and their noise (standard error of each mean), per-pixel correlation and slope."""
+    s_ad, s_fd = ad.sum((1, 2)), fd.sum((1, 2))
+    noise = np.hypot(s_ad.std(ddof=1) / np.sqrt(len(s_ad)), s_fd.std(ddof=1) / np.sqrt(len(s_fd)))
+    a, f = ad.mean(0).ravel(), fd.mean(0).ravel()
+    return dict(sum_ad=s_ad.mean(), sum_fd=s_fd.mean(), noise=noise,
+                corr=np.corrcoef(a, f)[0, 1], slope=(a @ f) / (f @ f))
+
+
+def set_R(params, x):
+    params["shape.R"] = 1.0 + x
+    params.update()
+
+
+def translate_x(params, x):
+    params["shape.to_world"] = mi.Transform4f().translate([x, 0, 0])
+    params.update()
+
+
+def test_torus_dR_matches_central_differences(variant_llvm):
+    scene = scene_with(TORUS, eye=[0, -3.5, 3.5], up=[0, 0, 1])
+    c = compare(gradient_images(scene, set_R), central_differences(scene, set_R))
+    # The silhouettes grow with R: the image darkens by a sum of about -450
+    assert c["sum_fd"] < -100
+    assert abs(c["sum_ad"] - c["sum_fd"]) <= 4 * c["noise"]
+    assert abs(c["sum_ad"] / c["sum_fd"] - 1) < 0.15  # noise: about 5% (measured)
+    # per pixel, as far as 4 x 64 spp allow (measured 0.96)
+    assert c["corr"] > 0.93
+    assert 0.9 < c["slope"] < 1.15
+
+
+def test_sphere_translation_matches_central_differences_and_builtin_sphere(variant_llvm):
+    vector = scene_with(SPHERE, eye=[0, 0, 5], up=[0, 1, 0])
+    builtin = scene_with({"type": "sphere"}, eye=[0, 0, 5], up=[0, 1, 0])
+    ad = gradient_images(vector, translate_x)
+    c = compare(ad, central_differences(vector, translate_x))
+    ref_ad = gradient_images(builtin, translate_x)
+    ref = compare(ref_ad, central_differences(builtin, translate_x))
+    # Moving sideways, the image gains on one edge what it loses on the other:
+    # the sums vanish (by symmetry) within the noise
+    assert abs(c["sum_ad"] - c["sum_fd"]) <= 4 * c["noise"]
+    assert c["corr"] > 0.97 and ref["corr"] > 0.97
+    assert 0.9 < c["slope"] < 1.15
+    # and the vector sphere's gradient image is the built-in sphere's
+    a, b = ad.mean(0).ravel(), ref_ad.mean(0).ravel()
+    assert np.corrcoef(a, b)[0, 1] > 0.98
+    assert abs((a @ b) / (b @ b) - 1) < 0.05
+    # a sharp image: the edge pixels carry the gradient, the inside none
+    assert np.abs(ad.mean(0)).max() > 5
