@@ -100,6 +100,18 @@ public:
                (m_pieces.size() ? (uint32_t) DiscontinuityFlags::PerimeterType : 0u);
     }
 
+    /** The ShapeType under which Mitsuba's projective integrators project a
+        guiding ray's hit onto the silhouette (ProjectOperation in Mitsuba's
+        python/ad/projective.py picks the routine by type): Sphere's calls
+        primitive_silhouette_projection for interior silhouettes, Cylinder's
+        for interior and perimeter ones. A shape of no listed type gets no
+        projection, and the octree guiding of indirect visibility then finds
+        no sample. On the CPU nothing else reads the type beyond is_mesh(),
+        is_instance() and the like, which both leave false. */
+    ShapeType projection_type() const {
+        return m_pieces.size() ? ShapeType::Cylinder : ShapeType::Sphere;
+    }
+
     size_t piece_count() const { return m_pieces.size(); }
 
     /// A boundary segment for a point of [0, 1]^3 (sample_silhouette).

@@ -337,6 +337,7 @@ public:
         m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
         m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);
         m_discontinuity_types = m_silhouettes.types();
+        m_shape_type = m_silhouettes.projection_type();
         m_built_to_world = m_to_world.scalar();
         ++m_builds;
     }

@@ -7,8 +7,12 @@ for what Mitsuba itself achieves.
 Each gradient is rendered as K independent estimates (seeds): the spread of their
 sums measures the noise, and the sums of AD and of the finite differences must
 agree within it. The scenes are lit by a `constant` background only: with a floor
-and its shadows the indirect visibility (`sppi`) would need far more samples than a
-test affords (docs/differentiable.md says why).
+and its shadows the indirect visibility (`sppi`) needs more samples (docs/differentiable.md says why), except in the one test of a floor
+under a sphere, lit by the background: there the shadow's part of the gradient is
+indirect visibility, and without it (`sppi = 0`) the estimate is wrong. (The same
+scene with a built-in `sphere` is off by a quarter even with `sppi`: its derivative
+with respect to its scale under an area light is, measured, 40% off the finite
+differences; docs/differentiable.md.)
 """
 
 import numpy as np
@@ -26,22 +30,38 @@ FD_SPP = 512    # per finite-difference render
 H = 0.02        # finite-difference step
 
 
-def scene_with(shape, eye, up):
+def scene_with(shape, eye, up, target=(0, 0, 0), floor=None, sppi=0):
+    """The shape before a constant background; or, with `floor` (its height), above a
+    floor and lit by a square area light instead, which casts its shadow."""
     shape = dict(shape, bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.4, 0.2]}})
+    extra = {"emitter": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}}}
+    if floor is not None:
+        extra = {
+            "floor": {"type": "rectangle",
+                      "to_world": mi.ScalarTransform4f().translate([0, 0, floor]).scale(6),
+                      "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.7}}},
+            "light": {"type": "rectangle",
+                      "to_world": mi.ScalarTransform4f().translate([0.5, 0.3, 4]).scale(1.5)
+                      .rotate([1, 0, 0], 180),
+                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}}},
+        }
     return mi.load_dict({
         "type": "scene",
-        "integrator": {"type": "direct_projective", "sppc": SPP, "sppp": SPP, "sppi": 0},
+        # guiding "none": the octree guiding of indirect visibility works (the
+        # shape projects its silhouettes) but costs minutes on this shape
+        "integrator": {"type": "direct_projective", "sppc": SPP, "sppp": SPP, "sppi": sppi,
+                       "guiding": "none"},
         "sensor": {"type": "perspective", "fov": 40,
-                   "to_world": mi.ScalarTransform4f().look_at(eye, [0, 0, 0], up),
+                   "to_world": mi.ScalarTransform4f().look_at(eye, target, up),
                    "film": {"type": "hdrfilm", "width": SIZE, "height": SIZE, "pixel_format": "rgb",
                             "rfilter": {"type": "box"}, "sample_border": True},
                    "sampler": {"type": "independent", "sample_count": SPP}},
-        "emitter": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
         "shape": shape,
+        **extra,
     })
 
 
-def gradient_images(scene, set_theta):
+def gradient_images(scene, set_theta, spp=SPP):
     """K forward-mode estimates of d(image)/d(theta) at theta = 0 (grey, per pixel)."""
     params = mi.traverse(scene)
     out = []
@@ -49,7 +69,7 @@ def gradient_images(scene, set_theta):
         theta = mi.Float(0.0)
         dr.enable_grad(theta)
         set_theta(params, theta)
-        image = mi.render(scene, params, spp=SPP, seed=10 + k)
+        image = mi.render(scene, params, spp=spp, seed=10 + k)
         dr.forward(theta)
         out.append(np.array(dr.grad(image), dtype=np.float64).mean(-1))
     set_theta(params, 0.0)
@@ -119,3 +139,23 @@ def test_sphere_translation_matches_central_differences_and_builtin_sphere(varia
     assert abs((a @ b) / (b @ b) - 1) < 0.05
     # a sharp image: the edge pixels carry the gradient, the inside none
     assert np.abs(ad.mean(0)).max() > 5
+
+
+def scale_by(params, x):
+    params["shape.to_world"] = mi.Transform4f().scale(1.0 + x)
+    params.update()
+
+
+def test_floor_shadow_needs_indirect_visibility(variant_llvm):
+    """A sphere above a floor, under an area light: growing, it widens its shadow.
+    With indirect visibility (sppi) AD meets the finite differences (measured:
+    -137 against -136); without it the shadow's share is missing (+15)."""
+    view = dict(eye=[0, -5, 2], up=[0, 0, 1], target=[0, 0, -0.3], floor=-1.5)
+    fd = central_differences(scene_with(SPHERE, **view), scale_by)
+    with_indirect = compare(gradient_images(scene_with(SPHERE, sppi=4 * SPP, **view), scale_by), fd)
+    without = compare(gradient_images(scene_with(SPHERE, sppi=0, **view), scale_by), fd)
+    assert with_indirect["sum_fd"] < -100
+    assert abs(with_indirect["sum_ad"] - with_indirect["sum_fd"]) <= 4 * with_indirect["noise"]
+    assert abs(with_indirect["sum_ad"] / with_indirect["sum_fd"] - 1) < 0.1
+    assert without["sum_ad"] - without["sum_fd"] > 8 * without["noise"]
+    assert with_indirect["corr"] > 0.8

@@ -231,3 +231,23 @@ def test18_precomputed_perimeter(variant_llvm):
     assert perimeter.any() and (kind == mi.DiscontinuityFlags.InteriorType.value).any()
     speed = 1 / arr(ss.pdf)[perimeter]
     assert abs(speed.reshape(-1, 8).mean(1).sum() / HELICOID_PERIMETER - 1) < 1e-4
+
+
+def test19_shape_type(variant_llvm):
+    """Mitsuba's projective integrators pick the routine that projects a guiding
+    ray's hit onto a silhouette by shape type: Sphere's calls
+    primitive_silhouette_projection for interior silhouettes, Cylinder's for
+    interior and perimeter ones. With no listed type the octree guiding of
+    indirect visibility finds no sample at all."""
+    assert mi.load_dict(SPHERE).shape_type() == mi.ShapeType.Sphere.value
+    assert mi.load_dict(TORUS).shape_type() == mi.ShapeType.Sphere.value
+    assert mi.load_dict(HELICOID).shape_type() == mi.ShapeType.Cylinder.value
+    h = mi.load_dict(HELICOID)
+    assert not h.is_mesh()
+    # the projection the Cylinder routine asks for, perimeter flag alone
+    si = h.eval_parameterization(mi.Point2f(0.9, 0.37))
+    ss = h.primitive_silhouette_projection(mi.Point3f(3, 1, 2), si,
+                                           mi.DiscontinuityFlags.PerimeterType, 0.)
+    assert np.all(arr(ss.discontinuity_type) == mi.DiscontinuityFlags.PerimeterType.value)
+    p = arr(ss.p)[:, 0]
+    assert abs(np.hypot(p[0], p[1]) - 1.0) < 1e-5  # the edge u = 1, nearest to uv.x = 0.9
