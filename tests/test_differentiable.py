@@ -247,14 +247,17 @@ def test_interaction_leaks_no_variables(variant_llvm, capfd):
 def test_symbolic_loops_differentiate_the_surface(integrator):
     """prb and prb_projective (symbolic loops) give d(mean image)/dR of the torus;
     the same estimator with evaluated loops (dr.JitFlag.SymbolicLoops off) is the
-    reference: equal to 1e-5 relative (measured: identical)."""
+    reference: equal to 1e-5 relative (measured: identical). prb_projective without
+    guiding: its default octree guiding of indirect visibility costs minutes on this
+    shape (docs/differentiable.md)."""
+    extra = ', "guiding": "none"' if integrator == "prb_projective" else ""
     code = textwrap.dedent(f"""
         import sys, drjit as dr, mitsuba as mi, vecsurf
         from vecsurf.truth import TORUS
         mi.set_variant("llvm_ad_rgb")
         dr.set_flag(dr.JitFlag.SymbolicLoops, sys.argv[1] == "symbolic")
         scene = mi.load_dict({{"type": "scene",
-            "integrator": {{"type": "{integrator}", "max_depth": 3}},
+            "integrator": {{"type": "{integrator}", "max_depth": 3{extra}}},
             "sensor": {{"type": "perspective", "fov": 40,
                 "to_world": mi.ScalarTransform4f().look_at([0, -5, 2], [0, 0, 0], [0, 0, 1]),
                 "film": {{"type": "hdrfilm", "width": 16, "height": 16,

@@ -159,3 +159,25 @@ def test_floor_shadow_needs_indirect_visibility(variant_llvm):
     assert abs(with_indirect["sum_ad"] / with_indirect["sum_fd"] - 1) < 0.1
     assert without["sum_ad"] - without["sum_fd"] > 8 * without["noise"]
     assert with_indirect["corr"] > 0.8
+
+
+def test_checked_case_reverse_mode(variant_llvm):
+    """The speed issue's checked case: a unit sphere 5 away before a constant
+    background (fov 40, 48 x 48, box filter), d(mean image)/d(scale) in reverse mode.
+    Measured at 512 spp: -0.2913 vector, -0.2911 built-in, -0.2921 central differences."""
+    means = {}
+    for name, shape in (("vector", SPHERE), ("builtin", {"type": "sphere"})):
+        scene = scene_with(shape, eye=[0, 0, 5], up=[0, 1, 0])
+        params = mi.traverse(scene)
+        theta = mi.Float(0.0)
+        dr.enable_grad(theta)
+        scale_by(params, theta)
+        dr.backward(dr.mean(mi.render(scene, params, spp=4 * SPP, seed=3)))
+        means[name] = float(dr.grad(theta)[0])
+        scale_by(params, 0.0)
+        if name == "vector":
+            fd = central_differences(scene, scale_by, seeds=(4,))
+            means["fd"] = float(fd.mean())
+    assert means["fd"] < -0.2
+    assert abs(means["vector"] / means["fd"] - 1) < 0.02
+    assert abs(means["vector"] / means["builtin"] - 1) < 0.02
