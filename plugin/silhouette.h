@@ -25,8 +25,8 @@
     For primary visibility (precompute_silhouette, then
     sample_precomputed_silhouette): the interior silhouette seen from V is the
     contour g = n . (F - V) / |F - V| = 0. It is found on a grid of each
-    surface's parameters (marching squares; the crossings of the grid's edges
-    polished in double precision) as chords between points of the contour.
+    surface's parameters as chords between points of the contour
+    (silhouette_curves.h, which also finds the perimeter edges).
     A sample along a chord is carried onto the contour by Newton's method
     across the chord; its density per unit length of the contour is exact,
     1 / |dp/ds| for the chord parameter s. The perimeter pieces follow the
@@ -45,6 +45,7 @@
 
 #include "area_sampling.h"
 #include "figure_interaction.h"
+#include "silhouette_curves.h"
 #include "surface.h"
 
 #include <algorithm>
@@ -79,11 +80,12 @@ public:
             const vecsurf::Surface &S = surfaces[k];
             flags[k] = (S.wrap_u ? WrapU : 0u) | (S.wrap_v ? WrapV : 0u);
             for (int e = 0; e < 4; ++e) {
-                if (!is_perimeter(surfaces, k, e, 1e-7 * diag)) continue;
+                if (!vecsurf::is_perimeter(surfaces, k, e, 1e-7 * diag)) continue;
                 flags[k] |= 1u << e;
                 for (int i = 0; i < P; ++i) {
-                    UV a = edge_point(S, e, (double) i / P), b = edge_point(S, e, (double) (i + 1) / P);
-                    m_pieces.push(k, (uint32_t) e, a, b, edge_length(S, e, a, b));
+                    UV a = vecsurf::edge_point(S, e, (double) i / P),
+                       b = vecsurf::edge_point(S, e, (double) (i + 1) / P);
+                    m_pieces.push(k, (uint32_t) e, a, b, vecsurf::edge_length(S, e, a, b));
                 }
             }
         }
@@ -194,7 +196,12 @@ public:
         const auto &S = *m_surfaces;
         m_seen = {};
         const int C = S.size() > 1 ? std::max(8, (int) (128 / std::sqrt((double) S.size()))) : 128;
-        for (size_t k = 0; k < S.size(); ++k) contour_chords(S[k], k, V, C);
+        std::vector<vecsurf::Chord> chords;
+        for (size_t k = 0; k < S.size(); ++k) {
+            chords.clear();
+            vecsurf::contour_chords(S[k], V, C, chords);
+            for (const vecsurf::Chord &c : chords) m_seen.push(k, Contour, c.a, c.b, c.length);
+        }
         for (size_t i = 0; i < m_pieces.size(); ++i) m_seen.push_from(m_pieces, i);
         if (m_seen.size() == 0)  // nothing to see: one index that samples nothing
             return { dr::full<DynamicBuffer<UInt32>>(NoSegment, 1),
@@ -253,9 +260,7 @@ private:
     static constexpr uint32_t WrapU = 1u << 4, WrapV = 1u << 5;
     static constexpr uint32_t NoSegment = 0xffffffffu;
 
-    struct UV {
-        double u, v;
-    };
+    using UV = vecsurf::UV;
 
     /// A segment of a parameter rectangle from (u, v) = a to b: a chord of
     /// the contour or a piece of an edge.
@@ -320,163 +325,6 @@ private:
             return s;
         }
     };
-
-    // -----------------------------------------------------------------
-    //  The perimeter (host, at upload)
-    // -----------------------------------------------------------------
-
-    /// (u, v) at the fraction t of edge e of S.
-    static UV edge_point(const vecsurf::Surface &S, int e, double t) {
-        double u = S.u_min + t * (S.u_max - S.u_min), v = S.v_min + t * (S.v_max - S.v_min);
-        switch (e) {
-            case vecsurf::Surface::UMin: return { S.u_min, v };
-            case vecsurf::Surface::UMax: return { S.u_max, v };
-            case vecsurf::Surface::VMin: return { u, S.v_min };
-            default:                     return { u, S.v_max };
-        }
-    }
-
-    /// The length of edge e of S from a to b (4-point Gauss-Legendre).
-    static double edge_length(const vecsurf::Surface &S, int e, const UV &a, const UV &b) {
-        const double x[4] = { -0.8611363115940526, -0.3399810435848563,
-                              0.3399810435848563, 0.8611363115940526 };
-        const double w[4] = { 0.3478548451374538, 0.6521451548625461,
-                              0.6521451548625461, 0.3478548451374538 };
-        double length = 0;
-        for (int i = 0; i < 4; ++i) {
-            double t = 0.5 + 0.5 * x[i];
-            vecsurf::SurfacePoint p = S.eval(a.u + t * (b.u - a.u), a.v + t * (b.v - a.v));
-            length += w[i] * vecsurf::norm(e < 2 ? p.fv * (b.v - a.v) : p.fu * (b.u - a.u));
-        }
-        return 0.5 * length;
-    }
-
-    /// Is edge e of surface k a boundary of the figure: not wrapped, not
-    /// collapsed, and no other edge of the figure runs along it (either way)?
-    static bool is_perimeter(const std::vector<vecsurf::Surface> &S, size_t k, int e,
-                             double tolerance) {
-        if ((e < 2 ? S[k].wrap_u : S[k].wrap_v) || S[k].collapsed[e]) return false;
-        const int n = 7;
-        auto point = [&](size_t s, int edge, double t) {
-            UV q = edge_point(S[s], edge, t);
-            return S[s].eval(q.u, q.v).p;
-        };
-        for (size_t k2 = 0; k2 < S.size(); ++k2)
-            for (int e2 = 0; e2 < 4; ++e2) {
-                if (k2 == k && e2 == e) continue;
-                double forward = 0, backward = 0;
-                for (int i = 0; i < n; ++i) {
-                    double t = (i + 0.5) / n;
-                    vecsurf::Vec3 p = point(k, e, t);
-                    forward = std::max(forward, vecsurf::norm(p - point(k2, e2, t)));
-                    backward = std::max(backward, vecsurf::norm(p - point(k2, e2, 1 - t)));
-                }
-                if (std::min(forward, backward) <= tolerance) return false;
-            }
-        return true;
-    }
-
-    // -----------------------------------------------------------------
-    //  The contour seen from a viewpoint (host, precompute)
-    // -----------------------------------------------------------------
-
-    /// g at (u, v) of S, in double: the cosine between the normal (the limit
-    /// normal at a pole) and the direction from V.
-    static double contour_value(const vecsurf::Surface &S, const vecsurf::Vec3 &V, double u,
-                                double v) {
-        vecsurf::Vec3 e = S.eval(u, v).p - V;
-        return vecsurf::dot(S.normal(u, v), e) / vecsurf::norm(e);
-    }
-
-    /// The root of g between a (g = ga) and b (g = gb) of opposite signs
-    /// (the Illinois method).
-    static UV crossing(const vecsurf::Surface &S, const vecsurf::Vec3 &V, const UV &a, double ga,
-                       const UV &b, double gb) {
-        double t0 = 0, t1 = 1, f0 = ga, f1 = gb, t = 0.5;
-        int side = 0;
-        for (int it = 0; it < 60 && t1 - t0 > 1e-14; ++it) {
-            t = (t0 * f1 - t1 * f0) / (f1 - f0);
-            double f = contour_value(S, V, a.u + t * (b.u - a.u), a.v + t * (b.v - a.v));
-            if (f == 0) break;
-            if ((f > 0) == (f1 > 0)) {
-                t1 = t;
-                f1 = f;
-                if (side == -1) f0 *= 0.5;
-                side = -1;
-            } else {
-                t0 = t;
-                f0 = f;
-                if (side == 1) f1 *= 0.5;
-                side = 1;
-            }
-        }
-        return { a.u + t * (b.u - a.u), a.v + t * (b.v - a.v) };
-    }
-
-    /// Marching squares on a C x C grid of S's parameters: the contour's
-    /// chords into m_seen, weighted by their length in space.
-    void contour_chords(const vecsurf::Surface &S, size_t k, const vecsurf::Vec3 &V, int C) const {
-        const int G = C + 1;
-        auto node = [&](int i, int j) {
-            return UV{ S.u_min + (S.u_max - S.u_min) * i / C, S.v_min + (S.v_max - S.v_min) * j / C };
-        };
-        std::vector<double> g((size_t) G * G);
-        for (int i = 0; i < G; ++i)
-            for (int j = 0; j < G; ++j) {
-                UV p = node(i, j);
-                g[(size_t) i * G + j] = contour_value(S, V, p.u, p.v);
-            }
-        auto value = [&](int i, int j) { return g[(size_t) i * G + j]; };
-        // The crossing on the grid's edge from node (i, j) along u (or v),
-        // polished once and shared by the two cells beside it
-        std::vector<UV> along[2] = { std::vector<UV>((size_t) G * G), std::vector<UV>((size_t) G * G) };
-        std::vector<char> done[2] = { std::vector<char>((size_t) G * G, 0),
-                                      std::vector<char>((size_t) G * G, 0) };
-        auto cross = [&](int i, int j, int dir) {
-            size_t id = (size_t) i * G + j;
-            if (!done[dir][id]) {
-                int i2 = i + (dir == 0), j2 = j + (dir == 1);
-                along[dir][id] = crossing(S, V, node(i, j), value(i, j), node(i2, j2), value(i2, j2));
-                done[dir][id] = 1;
-            }
-            return along[dir][id];
-        };
-        auto chord = [&](const UV &a, const UV &b) {
-            double length = vecsurf::norm(S.eval(a.u, a.v).p - S.eval(b.u, b.v).p);
-            if (length > 0) m_seen.push(k, Contour, a, b, length);
-        };
-        for (int i = 0; i < C; ++i)
-            for (int j = 0; j < C; ++j) {
-                // Corners counter-clockwise from (i, j); edge m joins corner m to m + 1
-                bool s[4] = { value(i, j) >= 0, value(i + 1, j) >= 0, value(i + 1, j + 1) >= 0,
-                              value(i, j + 1) >= 0 };
-                auto edge = [&](int m) {
-                    switch (m) {
-                        case 0: return cross(i, j, 0);
-                        case 1: return cross(i + 1, j, 1);
-                        case 2: return cross(i, j + 1, 0);
-                        default: return cross(i, j, 1);
-                    }
-                };
-                int cut[4], n = 0;
-                for (int m = 0; m < 4; ++m)
-                    if (s[m] != s[(m + 1) % 4]) cut[n++] = m;
-                if (n == 2) {
-                    chord(edge(cut[0]), edge(cut[1]));
-                } else if (n == 4) {
-                    // A saddle: the centre's sign says which corners connect
-                    UV c = { 0.5 * (node(i, j).u + node(i + 1, j).u), 0.5 * (node(i, j).v + node(i, j + 1).v) };
-                    bool centre = contour_value(S, V, c.u, c.v) >= 0;
-                    if (centre == s[0]) {
-                        chord(edge(0), edge(1));  // around corner 1
-                        chord(edge(2), edge(3));  // around corner 3
-                    } else {
-                        chord(edge(3), edge(0));  // around corner 0
-                        chord(edge(1), edge(2));  // around corner 2
-                    }
-                }
-            }
-    }
 
     // -----------------------------------------------------------------
     //  Boundary segments on the variant's types
