@@ -1,4 +1,4 @@
-"""Command-line tools: ``python -m vecsurf {plugin-dir,render,tessellate,bench,study}``."""
+"""Command-line tools: ``python -m vecsurf {plugin-dir,render,tessellate,bench,study,fit}``."""
 
 from __future__ import annotations
 
@@ -173,6 +173,16 @@ def cmd_study(args) -> int:
     return study.run(args)
 
 
+def cmd_fit(args) -> int:
+    from vecsurf import fit
+
+    if "_ad_" not in args.variant:
+        raise SystemExit(f"vecsurf fit: --variant {args.variant} has no automatic "
+                         "differentiation; use an *_ad_* variant (e.g. llvm_ad_rgb)")
+    _set_variant(args.variant)
+    return fit.run(args)
+
+
 def _number(kind: str, low: float, high: float = math.inf, closed_low: bool = False):
     """An argparse type: a number in (low, high) (or [low, high)); `2^-k` allowed."""
     def parse(text: str) -> float:
@@ -291,6 +301,44 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
     s.set_defaults(func=cmd_study)
+
+    s = sub.add_parser(
+        "fit", help="inverse rendering: fit a torus's R, r and translation to reference images",
+        description="Render reference images of a torus (R = 1, r = 0.35, translation "
+        "(0.15, -0.1, 0.05)) from two cameras, start 20% off (R x 1.2, r x 0.8, the "
+        "translation moved by 0.2 R along (1, 1, -1)/sqrt(3)) and fit R, r and the "
+        "translation back with Adam and the direct_projective integrator. Converged when "
+        "|R - R*|/R*, |r - r*|/r* and |t - t*|/R* are all within 1% (exit status 1 "
+        "otherwise). Writes reference.exr, history.csv and result.json to the output folder and "
+        "fit_loss.png, fit_reference.png, fit_before.png, fit_after.png to the images folder.")
+    s.add_argument("--quick", action="store_true",
+                   help="a small run (the test suite runs it): 50 iterations at 32x32")
+    s.add_argument("-o", "--output", default="fit",
+                   help="folder for reference.exr, history.csv and result.json (default: fit)")
+    s.add_argument("--images", help="folder for the PNG plot and images (default: the output folder)")
+    s.add_argument("--iterations", type=_count(1),
+                   help="Adam steps (default: 100; --quick: 50)")
+    s.add_argument("--res", type=_count(8), help="image side per camera in pixels "
+                                                 "(default: 64; --quick: 32)")
+    s.add_argument("--spp", type=_count(1),
+                   help="primal samples per pixel of each iteration's images (default: 32)")
+    s.add_argument("--sppc", type=_count(0), help="gradient samples per pixel, interior "
+                                                  "(direct_projective's sppc; default: 8)")
+    s.add_argument("--sppp", type=_count(0), help="gradient samples per pixel, primary "
+                                                  "silhouettes (direct_projective's sppp; default: 1)")
+    s.add_argument("--ref-spp", type=_count(1),
+                   help="samples per pixel of the reference (default: 512; --quick: 256)")
+    s.add_argument("--lr", type=_number("learning rate", 0.0, 1.0),
+                   help="Adam's learning rate for R and the translation, held for half the run "
+                        "and then lowered to lr/20; r's is 0.35 of it (default: 0.02)")
+    s.add_argument("--offset", type=_number("start offset, a fraction", 0.0, 0.5), default=0.2,
+                   help="how far off the start is, as a fraction (default: 0.2); the settings "
+                        "were tuned at 0.2")
+    s.add_argument("--seed", type=_count(0), default=0, help="seed of the iterations' samples "
+                                                             "(default: 0)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
+    s.set_defaults(func=cmd_fit)
     return p
 
 
