@@ -44,6 +44,7 @@ def test_function_converges(quick):
     for key, err in result.errors.items():
         assert err <= 0.01, f"{key}: {result.final[key]} vs {result.truth[key]} ({100 * err:.2f}%)"
     assert result.converged
+    assert result.settled() is not None
     assert len(result.history["loss"]) == fit.QUICK["iterations"]
     # the start is 20% off as documented
     start = fit.errors(result.start)
@@ -86,7 +87,7 @@ def test_command_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "vecsurf", "fit", "--quick", "--no-progress",
                         "-o", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "converged: every error within 1%" in r.stdout
+    assert "converged: every error within 1% (and from iteration" in r.stdout
     summary = json.loads((tmp_path / "result.json").read_text())
     assert summary["converged"] and summary["settings"]["quick"]
     for key, err in summary["errors"].items():

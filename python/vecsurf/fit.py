@@ -87,6 +87,15 @@ class FitResult:
     def converged(self) -> bool:
         return all(e <= TOLERANCE for e in self.errors.values())
 
+    def settled(self) -> int | None:
+        """The first iteration from which every error stays within 1% (None: never)."""
+        h = self.history
+        worst = np.max([h["err_" + p] for p in PARAMETERS], axis=0)
+        above = np.flatnonzero(worst > TOLERANCE)
+        if len(above) == 0:
+            return 0
+        return int(above[-1]) + 1 if above[-1] + 1 < len(worst) else None
+
     def timing(self) -> dict:
         """Median seconds per iteration (both cameras): all of it, the primal
         renders, the gradient (render_backward) and the ratio of the two. The
@@ -107,6 +116,8 @@ class FitResult:
                          f"{fmt(self.final[key]):>26s}{100 * self.errors[key]:9.3f}%")
         loss = self.history["loss"]
         t = self.timing()
+        settled = self.settled()
+        since = f" (and from iteration {settled} on)" if settled is not None else ""
         s = self.settings
         lines += [
             f"loss {loss[0]:.3e} -> {loss[-1]:.3e} ({loss[0] / loss[-1]:.0f}x lower; at the "
@@ -115,8 +126,8 @@ class FitResult:
             f"gradient {t['time_gradient']:.3f} s (sppc {s['sppc']}, sppp {s['sppp']}) = "
             f"{t['gradient_over_primal']:.1f}x the primal; {len(CAMERAS)} cameras, "
             f"{s['res']}x{s['res']} each",
-            "converged: every error within 1%" if self.converged else
-            "NOT converged: an error is above 1%"]
+            "converged: every error within 1%" + since if self.converged
+            else "NOT converged: an error is above 1%"]
         return "\n".join(lines)
 
 
@@ -258,7 +269,8 @@ def fit(quick: bool = False, offset: float = 0.2, seed: int = 0, progress: bool 
     dr.eval(reference)
     # The loss a perfect fit would have: the iterations' images are this noisy
     floor = [sum(dr.mean(dr.square(img - ref), axis=None).array[0]
-                 for img, ref in zip(_render_views(scene, None, 0, 2 * k + 1), reference))
+                 for img, ref in zip(_render_views(scene, None, 0, IMAGE_SEED + 2 * k + 2),
+                                     reference))
              for k in range(4)]
     _set(params, start["R"], start["r"], mi.Vector3f(start["translation"]))
     before = [np.array(v) for v in _render_views(scene, None, cfg["ref_spp"], IMAGE_SEED)]
@@ -393,6 +405,7 @@ def write_json(result: FitResult, path: Path) -> None:
                errors=result.errors, converged=result.converged, tolerance=TOLERANCE,
                loss_first=result.history["loss"][0], loss_last=result.history["loss"][-1],
                noise_floor=result.noise_floor, iterations=len(result.history["loss"]),
+               settled=result.settled(),
                settings=result.settings, timing=result.timing(), elapsed=result.elapsed,
                machine=bench.machine())
     path.write_text(json.dumps(out, indent=2) + "\n")
