@@ -6,8 +6,8 @@ Two quick fits (50 iterations, two cameras at 32 x 32): one through
 end with R, r and the translation within 1% of the truth (|R - R*| / R*,
 |r - r*| / r*, |t - t*| / R*; measured: 0.01% to 0.4% over several seeds) and
 a loss at least 10 times below the start's (measured: 15 to 20 times, the
-rest is the noise of the 32-spp images). About 45 s in all on 2 cores; no
-timing is asserted.
+rest is the noise of the 32-spp images). 34 s in all on 2 cores with nothing
+else running; no timing is asserted.
 """
 
 import csv

@@ -51,7 +51,7 @@ R_RANGE = (0.5, 2.0)
 r_FRACTION = (0.05, 0.9)  # of R: the torus stays a ring torus
 T_RANGE = (-1.0, 1.0)     # each component of the translation
 
-#: A full run (about 2 minutes on 2 cores) and the quick one the tests run.
+#: A full run (70 s on 2 cores) and the quick one the tests run (15 s).
 #: spp: primal samples per pixel of each iteration's images; sppc, sppp: the
 #: gradient's, interior and primary silhouette; ref_spp: the reference's.
 FULL = dict(iterations=100, res=64, spp=32, sppc=8, sppp=1, ref_spp=512, lr=0.02)
