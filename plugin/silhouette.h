@@ -127,7 +127,7 @@ public:
             SilhouetteSample3f ss = interior(q, L, d, shape, active);
             ss.pdf = m_area->density(cell_pmf, q, L.J.fu, L.J.fv) * dr::InvTwoPi<ScalarFloat>;
             ss.flags = flags;
-            return ss;
+            return finite_or_empty(ss, true);
         }
         if (!has_flag(flags, DiscontinuityFlags::PerimeterType) || m_pieces.size() == 0)
             return dr::zeros<SilhouetteSample3f>();
@@ -139,7 +139,7 @@ public:
         ss.prim_index = UVPrimIndex | piece;
         ss.pdf = pmf / speed * dr::InvFourPi<ScalarFloat>;
         ss.flags = flags;
-        return ss;
+        return finite_or_empty(ss, true);
     }
 
     /// The point of [0, 1]^3 that sample() maps to ss.
@@ -183,7 +183,7 @@ public:
             ss = perimeter(e, s, dr::normalize(J.p - viewpoint), theta, shape, found).first;
         }
         ss.flags = flags;
-        return ss;
+        return finite_or_empty(ss, false);
     }
 
     /// The silhouette seen from `viewpoint` as chords of the contour and the
@@ -245,7 +245,7 @@ public:
         ss.discontinuity_type = dr::select(valid, ss.discontinuity_type,
                                            (uint32_t) DiscontinuityFlags::Empty);
         ss.flags = ss.discontinuity_type;
-        return ss;
+        return finite_or_empty(ss, true);
     }
 
 private:
@@ -329,6 +329,25 @@ private:
     // -----------------------------------------------------------------
     //  Boundary segments on the variant's types
     // -----------------------------------------------------------------
+
+    /** An empty sample where a sample has no finite boundary term, or (with
+        `density`) no positive density: at a pole, where F_u x F_v vanishes
+        and the point is sampled with density 0, or where no silhouette was
+        found. The integrators skip an empty sample; a NaN they would
+        multiply into the gradient. */
+    static SilhouetteSample3f finite_or_empty(const SilhouetteSample3f &ss, bool density) {
+        auto finite3 = [](const auto &x) {
+            return dr::isfinite(x.x()) && dr::isfinite(x.y()) && dr::isfinite(x.z());
+        };
+        Mask ok = ss.discontinuity_type != (uint32_t) DiscontinuityFlags::Empty &&
+                  dr::isfinite(ss.foreshortening) && finite3(ss.p) && finite3(ss.n) &&
+                  finite3(ss.d) && finite3(ss.silhouette_d);
+        if (density)
+            ok &= ss.pdf > 0.f && dr::isfinite(ss.pdf);
+        SilhouetteSample3f out = dr::select(ok, ss, dr::zeros<SilhouetteSample3f>());
+        out.flags = ss.flags;
+        return out;
+    }
 
     /// Second-order jets at q and the unit normal (the limit normal at a pole).
     struct Local {

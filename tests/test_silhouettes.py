@@ -251,3 +251,42 @@ def test19_shape_type(variant_llvm):
     assert np.all(arr(ss.discontinuity_type) == mi.DiscontinuityFlags.PerimeterType.value)
     p = arr(ss.p)[:, 0]
     assert abs(np.hypot(p[0], p[1]) - 1.0) < 1e-5  # the edge u = 1, nearest to uv.x = 0.9
+
+
+@pytest.mark.parametrize("name", ["sphere", "helicoid", "teapot"])
+def test_no_sample_carries_a_nan(variant_llvm, name):
+    """Samples at a pole (where F_u x F_v vanishes and the density is 0), on a patch
+    without perimeter edges, or where no contour is found are empty, the kind the
+    integrators skip; every other field is finite (a NaN would reach the gradient).
+    Samples on the corners and edges of [0, 1]^3, and projections from a grid of uv."""
+    import vecsurf
+    shapes = {"sphere": SPHERE, "helicoid": HELICOID,
+              "teapot": {"type": "vectorsurface",
+                         "filename": str(vecsurf.PLUGIN_DIR / "data" / "teapot.bpt")}}
+    s = mi.load_dict(shapes[name])
+    x = np.array([0, 1e-7, 0.5, 1 - 1e-7, 1.0])
+    corners = np.array(np.meshgrid(x, x, x)).reshape(3, -1)
+    F = mi.DiscontinuityFlags
+    fields = ("p", "n", "d", "silhouette_d", "foreshortening", "pdf")
+
+    def finite(ss, names=fields):
+        return all(np.all(np.isfinite(arr(getattr(ss, f)))) for f in names)
+
+    for flags in (F.InteriorType, F.PerimeterType, F.AllTypes):
+        ss = s.sample_silhouette(mi.Point3f(corners), flags.value)
+        assert finite(ss)
+        valid = arr(ss.discontinuity_type) != F.Empty.value
+        assert np.all(arr(ss.pdf)[valid] > 0)
+        assert np.all(np.isfinite(arr(s.invert_silhouette_sample(ss))))
+    u = np.linspace(0, 1, 21)
+    si = s.eval_parameterization(mi.Point2f(np.array(np.meshgrid(u, u)).reshape(2, -1)))
+    for V in (mi.ScalarPoint3f(0, 0, 5), mi.ScalarPoint3f(3, -2, 1.5), mi.ScalarPoint3f(0, 0, 0.2)):
+        for flags in (F.InteriorType, F.PerimeterType):
+            assert finite(s.primitive_silhouette_projection(mi.Point3f(V), si, flags.value, 0.),
+                          ("p", "n", "d", "foreshortening"))
+        indices, weights = s.precompute_silhouette(V)
+        assert np.all(np.isfinite(arr(weights)))
+        n = len(arr(weights))
+        ss = s.sample_precomputed_silhouette(V, mi.UInt32(np.repeat(arr(indices), 5).astype(np.uint32)),
+                                             mi.Float(np.tile(np.linspace(0, 1, 5), n)))
+        assert finite(ss)
