@@ -30,7 +30,8 @@ FD_SPP = 512    # per finite-difference render
 H = 0.02        # finite-difference step
 
 
-def scene_with(shape, eye, up, target=(0, 0, 0), floor=None, sppi=0):
+def scene_with(shape, eye, up, target=(0, 0, 0), floor=None, sppi=0,
+               integrator="direct_projective"):
     """The shape before a constant background; or, with `floor` (its height), above a
     floor and lit by a square area light instead, which casts its shadow."""
     shape = dict(shape, bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.4, 0.2]}})
@@ -49,8 +50,9 @@ def scene_with(shape, eye, up, target=(0, 0, 0), floor=None, sppi=0):
         "type": "scene",
         # guiding "none": the octree guiding of indirect visibility works (the
         # shape projects its silhouettes) but costs minutes on this shape
-        "integrator": {"type": "direct_projective", "sppc": SPP, "sppp": SPP, "sppi": sppi,
-                       "guiding": "none"},
+        "integrator": dict({"type": integrator, "sppc": SPP, "sppp": SPP, "sppi": sppi,
+                            "guiding": "none"},
+                           **({"max_depth": 3} if integrator == "prb_projective" else {})),
         "sensor": {"type": "perspective", "fov": 40,
                    "to_world": mi.ScalarTransform4f().look_at(eye, target, up),
                    "film": {"type": "hdrfilm", "width": SIZE, "height": SIZE, "pixel_format": "rgb",
@@ -109,8 +111,11 @@ def translate_x(params, x):
     params.update()
 
 
-def test_torus_dR_matches_central_differences(variant_llvm):
-    scene = scene_with(TORUS, eye=[0, -3.5, 3.5], up=[0, 0, 1])
+@pytest.mark.parametrize("integrator", ["direct_projective", "prb_projective"])
+def test_torus_dR_matches_central_differences(variant_llvm, integrator):
+    """prb_projective (depth 3: the torus also lit by itself): measured -422 +- 20
+    against -424."""
+    scene = scene_with(TORUS, eye=[0, -3.5, 3.5], up=[0, 0, 1], integrator=integrator)
     c = compare(gradient_images(scene, set_R), central_differences(scene, set_R))
     # The silhouettes grow with R: the image darkens by a sum of about -450
     assert c["sum_fd"] < -100
