@@ -469,24 +469,21 @@ private:
                     break;
                 }
             }
-            if (!unique && free) {
+            if (!unique) {
                 /* Within the cone of tangency Newton may close in on a tangency
                    only linearly (the Jacobian turns singular there), about
                    halving its error per step: a ray spawned from the surface
                    in a grazing direction, or one passing a hair off it. Where
                    the root it closes in on (extrapolated from three such
-                   steps) lies at the ray's origin or behind it, no root in
-                   range follows: stop. */
+                   unclamped steps in a row) lies at the ray's origin or
+                   behind it, no root in range follows: stop. */
                 double t1 = dot(e.p + fx * dx + fy * dy - r.o, r.d) * pr.inv_dd;
                 double dt = t1 - t_last, ratio = dt / dt_last;
-                bool linear = ratio >= 0.25 && ratio <= 0.75;
+                bool linear = free && ratio >= 0.25 && ratio <= 0.75;
                 linear_steps = linear ? linear_steps + 1 : 0;
-                if (linear_steps >= 2) {
-                    double t_limit = t1 + dt * ratio / (1.0 - ratio);
-                    if (t_limit < pr.origin_zone) {
-                        VECSURF_COUNT(beyond);
-                        break;
-                    }
+                if (linear_steps >= 2 && t1 + dt * ratio / (1.0 - ratio) < pr.origin_zone) {
+                    VECSURF_COUNT(beyond);
+                    break;
                 }
                 dt_last = dt;
                 t_last = t1;
