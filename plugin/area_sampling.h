@@ -30,10 +30,7 @@ struct AreaCells {
 
 /// Areas of the C x C parameter cells of every surface of a figure.
 inline AreaCells integrate_cell_areas(const std::vector<Surface> &surfaces, int C) {
-    const double x[4] = { -0.8611363115940526, -0.3399810435848563,
-                          0.3399810435848563, 0.8611363115940526 };
-    const double w[4] = { 0.3478548451374538, 0.6521451548625461,
-                          0.6521451548625461, 0.3478548451374538 };
+    const double *x = GaussLegendreX, *w = GaussLegendreW;
     AreaCells cells;
     cells.per_side = C;
     cells.area.assign(surfaces.size() * C * C, 0.0);

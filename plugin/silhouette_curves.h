@@ -49,10 +49,7 @@ inline UV edge_point(const Surface &S, int e, double t) {
 
 /// The length of edge e of S from a to b (4-point Gauss-Legendre).
 inline double edge_length(const Surface &S, int e, const UV &a, const UV &b) {
-    const double x[4] = { -0.8611363115940526, -0.3399810435848563,
-                          0.3399810435848563, 0.8611363115940526 };
-    const double w[4] = { 0.3478548451374538, 0.6521451548625461,
-                          0.6521451548625461, 0.3478548451374538 };
+    const double *x = GaussLegendreX, *w = GaussLegendreW;
     double length = 0;
     for (int i = 0; i < 4; ++i) {
         double t = 0.5 + 0.5 * x[i];

@@ -68,6 +68,13 @@ template <typename T> VECSURF_INLINE Vec3T<T> cross(const Vec3T<T> &a, const Vec
 }
 template <typename T> VECSURF_INLINE T norm(const Vec3T<T> &a) { return std::sqrt(dot(a, a)); }
 
+/// The 4-point Gauss-Legendre rule on [-1, 1] (exact to degree 7): the areas
+/// of parameter cells and the lengths of perimeter edges integrate with it.
+inline constexpr double GaussLegendreX[4] = { -0.8611363115940526, -0.3399810435848563,
+                                              0.3399810435848563, 0.8611363115940526 };
+inline constexpr double GaussLegendreW[4] = { 0.3478548451374538, 0.6521451548625461,
+                                              0.6521451548625461, 0.3478548451374538 };
+
 /// F_u x F_v counts as vanishing (a pole, an apex) below this fraction of
 /// |F_u| |F_v|; the normal is then taken this fraction of the ranges inside.
 constexpr double SingularRatio = 1e-6;
