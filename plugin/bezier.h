@@ -120,6 +120,39 @@ void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T
         evaluate_bezier_n<Order, 0, 0>(deg_u, deg_v, P, u, v, out);
 }
 
+/// The control points of the part [a, b] of a Bezier curve of degree n
+/// (0 <= a < b <= 1; `c` and `out` hold n + 1 values, `stride` apart): de
+/// Casteljau at b keeps [0, b], then at a / b keeps [a, b].
+inline void bezier_segment(int n, const double *c, int stride, double a, double b, double *out) {
+    double w[MaxBezierDegree + 1], left[MaxBezierDegree + 1];
+    for (int i = 0; i <= n; ++i) w[i] = c[i * stride];
+    for (int k = 0; k <= n; ++k) {  // left[k]: first point of level k at b
+        left[k] = w[0];
+        for (int i = 0; i < n - k; ++i) w[i] = (1 - b) * w[i] + b * w[i + 1];
+    }
+    double s = b > 0 ? a / b : 0.0;
+    for (int i = 0; i <= n; ++i) w[i] = left[i];
+    for (int k = 0; k <= n; ++k) {  // right part: last point of each level at s
+        out[(n - k) * stride] = w[n - k];
+        for (int i = 0; i < n - k; ++i) w[i] = (1 - s) * w[i] + s * w[i + 1];
+    }
+}
+
+/// The control net of the part [u0, u1] x [v0, v1] of a patch (object
+/// space, laid out as BezierPatch::control): its points' hull holds F there,
+/// and their differences hold F_u and F_v.
+inline std::vector<double> bezier_subpatch(const BezierPatch &p, double u0, double u1, double v0,
+                                           double v1) {
+    const int m = p.deg_u, n = p.deg_v, row = 3 * (n + 1);
+    std::vector<double> q(p.control);
+    std::vector<double> tmp(q.size());
+    for (int j = 0; j <= n; ++j)      // along u: points i = 0..m of column j
+        for (int a = 0; a < 3; ++a) bezier_segment(m, q.data() + 3 * j + a, row, u0, u1, tmp.data() + 3 * j + a);
+    for (int i = 0; i <= m; ++i)      // along v: points j = 0..n of row i
+        for (int a = 0; a < 3; ++a) bezier_segment(n, tmp.data() + i * row + a, 3, v0, v1, q.data() + i * row + a);
+    return q;
+}
+
 /// The same patch at degrees (m, n) >= its own, by degree elevation (exact):
 /// Q_i = i/(m+1) P_{i-1} + (1 - i/(m+1)) P_i, once per added degree.
 inline BezierPatch elevate(const BezierPatch &p, int m, int n) {

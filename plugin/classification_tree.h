@@ -100,9 +100,13 @@ struct Piece {
     float sin_spread;           ///< sine of the widest angle between a normal and n0
     bool singular;              ///< holds samples where F_u x F_v = 0 (a pole, an apex)
     uint8_t pole;               ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
-    float kappa;                ///< rough bound on its curvature: normal turn / half size
-    float h0, h1;               ///< n0 . F over the piece, padded
-    Boxf aabb;                  ///< bounds of the piece, padded
+    float h0, h1;               ///< n0 . F over the piece (an enclosure)
+    Boxf aabb;                  ///< F over the piece's rectangle (an enclosure)
+    /// Bounds of |F_uu|, |F_uv|, |F_vv|, coordinate by coordinate, over the
+    /// rectangle, for the certificates of the iteration; +inf where F is not
+    /// twice differentiable there (abs, min, max) or they are unbounded
+    Vec3f muu, muv, mvv;
+    bool may_vanish;            ///< F_u x F_v may vanish in the rectangle
 };
 
 /// Child c (bit a set: upper half along axis a) of a box split through its centre.

@@ -23,6 +23,7 @@
 
 #include "classification_tree.h"
 #include "lanes.h"
+#include "root_certificate.h"
 
 namespace vecsurf {
 
@@ -31,7 +32,9 @@ namespace vecsurf {
 #if defined(VECSURF_COUNTERS)
 struct Counters {
     uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fails = 0, packets = 0,
-             lanes = 0, beyond = 0, outside = 0, nodes = 0;  ///< packets: calls, lanes: rays
+             lanes = 0, beyond = 0, outside = 0, nodes = 0,  ///< packets: calls, lanes: rays
+             excluded = 0, searches = 0, boxes = 0, tiny = 0, overflow = 0, stackfull = 0,
+             search_regular = 0, search_unknown_hit = 0;  ///< certificates
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -50,10 +53,18 @@ struct Hit {
     double t = std::numeric_limits<double>::infinity();
     double u = 0.0, v = 0.0;
     double u_unwrapped = 0.0, v_unwrapped = 0.0;  ///< as the iteration left them
-    bool single = false;   ///< the ray crosses the piece at most once
-    bool settled = false;  ///< no root: that crossing is known to lie outside [0, maxt]
+    bool single = false;   ///< the piece's nearest root in [0, maxt] is this hit (or none)
+    bool settled = false;  ///< the piece has no root in [0, maxt]
     uint32_t domain = 0;
     bool valid() const { return t < std::numeric_limits<double>::infinity(); }
+    /// A root at t, (u, v) as the iteration left them (unwrapped) on S.
+    void set(double t_, double u_, double v_, const Surface &S) {
+        t = t_;
+        u_unwrapped = u_;
+        v_unwrapped = v_;
+        u = Surface::wrap(u_, S.wrap_u, S.u_min, S.u_max);
+        v = Surface::wrap(v_, S.wrap_v, S.v_min, S.v_max);
+    }
 };
 
 /// Ray against box (a Box, or a Boxf for rays in single precision): narrows
@@ -141,6 +152,8 @@ struct Chart {
 };
 
 class DomainIteration {
+    static constexpr double Inf = std::numeric_limits<double>::infinity();
+
 public:
     static constexpr int MaxNewtonSteps = 12;
 
@@ -182,15 +195,18 @@ public:
     /// domain's box grown by the margin), t in [0, maxt]. A domain's nearest
     /// root is the nearest over its pieces (the walk visits each;
     /// tree_traversal.h). With `any_hit` (shadow rays) the first root found.
+    ///
+    /// The answer is proved (root_certificate.h): the piece's rectangle is
+    /// shown free of roots, or to hold at most one (then Newton's root is
+    /// it), or it is split until every part is one of these, nearest parts
+    /// first, so that no root nearer than the one returned is left.
     Hit intersect_piece(const PreparedRay &pr, const Piece &pc, const Box &box,
                         bool any_hit = false) const {
         const RayD &ray = pr.ray;
         Hit h;
         VECSURF_COUNT(domains);
         // Cull by the piece's bounds met with the box; seed on the ray's
-        // stretch in the same grown by the margin (a grazing ray's roots may
-        // lie just outside the stretch through the tight bounds, where Newton
-        // is poorly posed)
+        // stretch in the same grown by the margin
         double ta = 0.0, tb = ray.maxt;
         clip_box(ray, pr.inv_d, box, ta, tb);
         double pa = ta, pb = tb;
@@ -202,48 +218,46 @@ public:
         clip_slab(ray, pc, pa, pb, m_tree.margin);
         VECSURF_COUNT(pieces);
 
-        Model model(pr, pc);
-        /* A ray steeper than the piece's normal cone crosses it at most once
-           (the piece is a graph over the plane of n0): a root found outside
-           the ray's range or the domain settles the piece. Only rays within
-           the cone of tangency need more seeds. */
-        const bool single = std::abs(dot(ray.d, pc.n0)) > pc.sin_spread * pr.len_d;
-        const double patience = single ? 2.0 : 4.0;
+        // The whole rectangle, from the enclosures the piece keeps: no formula evaluated
+        RectCertificate whole = certify_piece(pr, pc);
+        if (whole.verdict == RectCertificate::NoRoot || whole.t_hi < 0.0 || whole.t_lo > ray.maxt) {
+            VECSURF_COUNT(excluded);
+            h.settled = true;  // no root of this piece in [0, maxt], in any domain
+            return h;
+        }
+        const bool single = whole.verdict != RectCertificate::Unknown;
         h.single = single;
-        Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience, single);
+        Model model(pr, pc);
+        const double patience = single ? 2.0 : 4.0;
+        Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience);
+        // More seeds only where one root settles the piece: elsewhere the
+        // search follows anyway, and one root found is enough to prune it
         for (double ts : { pa, pb }) {
-            if (st.hit || (st.elsewhere && single)) break;
-            st = newton(pr, pc, model.seed(ray, pc, ts), box, h, patience, single);
+            if (!single || st.root) break;
+            st = newton(pr, pc, model.seed(ray, pc, ts), box, h, patience);
         }
-        h.settled = st.settled && !st.hit;
-        if (pc.singular && !single) {
-            // A grazing ray that none of the seeds on it reached, on a piece
-            // around a singular point (where the model is poor and Newton's
-            // basins are small): seeds spread over the piece
-            for (int k = 0; k < 9 && !st.hit; ++k) {
-                double su = (0.5 + k % 3) / 3.0, sv = (0.5 + k / 3) / 3.0;
-                st.hit = newton(pr, pc, { pc.u0 + su * (pc.u1 - pc.u0), pc.v0 + sv * (pc.v1 - pc.v0) },
-                                box, h, patience, false).hit;
+        if (single && st.root && in_rect(pc, st.u, st.v)) {
+            /* The ray crosses the rectangle at most once, and Newton found
+               that crossing: the piece's root, whichever domain's box holds it */
+            if (st.t >= 0.0 && st.t <= ray.maxt && !st.hit) {
+                h.set(st.t, st.u, st.v, m_s[pc.surface]);
             }
+            h.settled = !h.valid();
+            return h;
         }
-        if (!any_hit && st.hit && !single && h.t > pa + pr.separation) {
-            // The ray is within the piece's normal cone of tangency, so it may
-            // cross the piece again before the root found: look from the entry
-            // and from halfway to that root. Seeds are projected through the
-            // tangent plane at the root found: the model would send a seed
-            // between two close roots to either of them.
-            const double t1 = h.t;
-            SurfacePoint at = m_s[pc.surface].eval(h.u_unwrapped, h.v_unwrapped);
-            for (double ts : { pa, 0.5 * (pa + t1) }) {
-                Hit h2;
-                bool found = newton(pr, pc, project(at, h, ray.o + ray.d * ts, pc), box, h2,
-                                    patience, false).hit;
-                if (found && h2.t < t1 - pr.separation) {
-                    h = h2;
-                    break;
-                }
-            }
-        }
+        if (any_hit && st.hit) return h;
+#if defined(VECSURF_COUNTERS)
+        if (single) ++counters.search_regular;
+        else if (st.hit) ++counters.search_unknown_hit;
+#endif
+        /* Prove that nothing nearer is left in the rectangle, or find it: in
+           the whole rectangle, whichever domain's box holds a root (a root is
+           a root), so that the piece is done with for this ray in every
+           domain that holds it */
+        const Box everywhere{ Vec3(-Inf, -Inf, -Inf), Vec3(Inf, Inf, Inf) };
+        search(pr, pc, everywhere, whole, h, any_hit);
+        h.single = true;
+        h.settled = !h.valid();
         return h;
     }
 
@@ -312,26 +326,269 @@ private:
         }
     };
 
-    /// (u, v) of the point nearest to P on the tangent plane at a root.
-    static std::pair<double, double> project(const SurfacePoint &at, const Hit &h, const Vec3 &P,
-                                             const Piece &pc) {
-        double a = dot(at.fu, at.fu), b = dot(at.fu, at.fv), d = dot(at.fv, at.fv);
-        double det = a * d - b * b;
-        if (!(std::abs(det) > 0.0)) return { h.u_unwrapped, h.v_unwrapped };
-        Vec3 q = P - at.p;
-        double x = dot(at.fu, q), y = dot(at.fv, q);
-        double du = (d * x - b * y) / det, dv = (a * y - b * x) / det;
-        return { clamp(h.u_unwrapped + du, pc.u0, pc.u1), clamp(h.v_unwrapped + dv, pc.v0, pc.v1) };
-    }
-
     static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
     /// The outcome of one Newton run: a root in the domain and in [0, maxt]
     /// (hit), a root outside them (elsewhere), or neither (no root from this
-    /// seed); settled: `unique`, and its root lies outside [0, maxt].
+    /// seed); root: it converged, to (u, v) at t (unwrapped, whether a hit
+    /// or not).
     struct Outcome {
-        bool hit = false, elsewhere = false, settled = false;
+        bool hit = false, elsewhere = false, root = false;
+        double u = 0.0, v = 0.0, t = 0.0;
     };
+
+    static bool in_rect(const Piece &pc, double u, double v) {
+        return u >= pc.u0 && u <= pc.u1 && v >= pc.v0 && v <= pc.v1;
+    }
+
+    /// What is known of F over X = [mu +- hu] x [mv +- hv] of piece pc
+    /// (root_certificate.h): F, F_u, F_v at the middle (`at`, when the
+    /// caller has it) with the piece's bounds of the second derivatives; on
+    /// a surface that is not twice differentiable, enclosures of F_u, F_v
+    /// over X by interval arithmetic.
+    LocalModel local_model(const Piece &pc, double mu, double mv, double hu, double hv,
+                           const SurfacePoint *at) const {
+        const Surface &S = m_s[pc.surface];
+        LocalModel x;
+        x.mu = mu; x.mv = mv; x.hu = hu; x.hv = hv;
+        x.slack = 1e-12 * m_tree.scale;
+        if (twice_differentiable(pc)) {
+            x.at = at ? *at : S.eval(mu, mv);
+            edge_tolerance(x, S);
+            const Vec3 muu = pc.muu, muv = pc.muv, mvv = pc.mvv;
+            x.ru = muu * hu + muv * hv;
+            x.rv = muv * hu + mvv * hv;
+            x.rem = (muu * (hu * hu) + muv * (2.0 * hu * hv) + mvv * (hv * hv)) * 0.5;
+            return x;
+        }
+        RectBounds rb = S.bound(mu - hu, mu + hu, mv - hv, mv + hv);
+        x.at.p = at ? at->p : S.eval(mu, mv).p;
+        for (int a = 0; a < 3; ++a) {
+            x.at.fu[a] = rb.fu[a].mid();
+            x.at.fv[a] = rb.fv[a].mid();
+            x.ru[a] = 0.5 * rb.fu[a].width() * (1 + 1e-12);
+            x.rv[a] = 0.5 * rb.fv[a].width() * (1 + 1e-12);
+            if (!std::isfinite(x.ru[a]) || !std::isfinite(x.rv[a]))
+                x.ru[a] = x.rv[a] = std::numeric_limits<double>::infinity();
+        }
+        x.rem = x.ru * hu + x.rv * hv;
+        edge_tolerance(x, S);
+        return x;
+    }
+
+    /// Roots within float resolution (1e-7 of the tree's size) beyond a
+    /// part count as the part's, in parameter units at its middle (at most a
+    /// millionth of the range, where F_u or F_v vanishes).
+    void edge_tolerance(LocalModel &x, const Surface &S) const {
+        const double res = 1e-7 * m_tree.scale;
+        x.eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(x.at.fu) + 1e-300));
+        x.ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(x.at.fv) + 1e-300));
+    }
+
+    static bool twice_differentiable(const Piece &pc) {
+        return std::isfinite(pc.muu.x + pc.muu.y + pc.muu.z + pc.muv.x + pc.muv.y + pc.muv.z +
+                             pc.mvv.x + pc.mvv.y + pc.mvv.z);
+    }
+
+    RectCertificate certify(const PreparedRay &pr, const LocalModel &x) const {
+        return RectCertificate::certify(pr.ray.o, pr.ray.d, pr.e1, pr.e2, pr.inv_dd, x);
+    }
+
+    /// The certificate of the piece's whole rectangle: from what the piece
+    /// keeps, no formula evaluated (on a surface with second derivatives).
+    RectCertificate certify_piece(const PreparedRay &pr, const Piece &pc) const {
+        SurfacePoint at{ pc.pc, pc.fu, pc.fv };
+        return certify(pr, local_model(pc, pc.cu, pc.cv, 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), &at));
+    }
+
+    /// A part of a piece's rectangle: m +- (hu, hv), and a lower bound of t over it.
+    struct SearchPart { double mu, mv, hu, hv, t; };
+
+    /// Parts of the rectangle the search may hold at once, and visit in all.
+    static constexpr int SearchStack = 256, MaxBoxes = 2048;
+
+    /**
+     * Search of the piece's rectangle for a root nearer than h, depth first
+     * and front to back: take a part; drop it if it proves no root
+     * (or none before h, in [0, maxt] or in the box); polish its root if it
+     * proves exactly one; otherwise split it across its longer side (as F
+     * maps it). A part smaller than float resolution that proves nothing (at
+     * a point where F_u x F_v = 0: a pinch point, a cusp, an apex) counts as
+     * a hit at its middle. A part that begins beyond the nearest root found
+     * is dropped unseen; when none is left, that root is the piece's nearest.
+     */
+    void search(const PreparedRay &pr, const Piece &pc, const Box &box, const RectCertificate &whole,
+                Hit &h, bool any_hit) const {
+        using Part = SearchPart;
+        VECSURF_COUNT(searches);
+        const Surface &S = m_s[pc.surface];
+        const RayD &ray = pr.ray;
+        const double resolution = 1e-7 * m_tree.scale;
+        Part parts[SearchStack];
+        int n = 0, visited = 0;
+        Part X{ pc.cu, pc.cv, 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), whole.t_lo };
+        RectCertificate c = whole;
+        SurfacePoint m{ pc.pc, pc.fu, pc.fv };
+        LocalModel x = local_model(pc, X.mu, X.mv, X.hu, X.hv, &m);
+        for (;;) {
+            // What this part proves
+            const double limit = std::min(ray.maxt, h.t);
+            // (a part wholly nearer than the origin zone can only hold the
+            // surface a spawned ray leaves: a grazing one would be split to
+            // float resolution there for nothing)
+            bool drop = c.verdict == RectCertificate::NoRoot || c.t_hi < pr.origin_zone || c.t_lo > limit;
+            for (int a = 0; a < 3 && !drop; ++a)
+                drop = m.p[a] + c.size < box.lo[a] || m.p[a] - c.size > box.hi[a];
+            if (!drop && c.verdict == RectCertificate::Unique) {
+                drop = true;
+                if (!(h.valid() && std::abs(h.u_unwrapped - X.mu) <= X.hu &&
+                      std::abs(h.v_unwrapped - X.mv) <= X.hv)) {  // else the root known already
+                    Hit r;
+                    if (polish(pr, pc, X.mu, X.mv, X.hu, X.hv, c, box, r) && r.t < h.t) {
+                        h = r;
+                        if (any_hit) return;
+                    }
+                }
+            }
+            if (!drop && c.size <= resolution) {
+                drop = true;
+                VECSURF_COUNT(tiny);
+                double t = dot(m.p - ray.o, ray.d) * pr.inv_dd;
+                if (t >= 0.0 && t <= limit && contains(box, m.p, resolution)) {
+                    h.set(t, X.mu, X.mv, S);
+                    if (any_hit) return;
+                }
+            }
+            if (!drop) {
+                if (c.verdict == RectCertificate::AtMostOne &&
+                    std::max(0.0, std::min(X.hu, c.kr[0]) ) * std::min(X.hv, c.kr[1]) < 0.25 * X.hu * X.hv) {
+                    // Krawczyk narrowed the part: its root, if any, is in K met with X
+                    double u0 = std::max(X.mu - X.hu, X.mu + c.kc[0] - c.kr[0]),
+                           u1 = std::min(X.mu + X.hu, X.mu + c.kc[0] + c.kr[0]),
+                           v0 = std::max(X.mv - X.hv, X.mv + c.kc[1] - c.kr[1]),
+                           v1 = std::min(X.mv + X.hv, X.mv + c.kc[1] + c.kr[1]);
+                    /* Met with X, K is empty only by rounding (the test above
+                       allows for it): its root lies on X's border, as where
+                       two patches share an edge; keep that point */
+                    if (u0 > u1) u0 = u1 = clamp(X.mu + c.kc[0], X.mu - X.hu, X.mu + X.hu);
+                    if (v0 > v1) v0 = v1 = clamp(X.mv + c.kc[1], X.mv - X.hv, X.mv + X.hv);
+                    if (n < SearchStack)
+                        parts[n++] = { 0.5 * (u0 + u1), 0.5 * (v0 + v1), 0.5 * (u1 - u0), 0.5 * (v1 - v0), c.t_lo };
+                    else
+                        VECSURF_COUNT(stackfull);
+                } else if (n + 2 <= SearchStack) {
+                    // Split across the side along which F spans more (F_u,
+                    // F_v as bounded over the part: at a pole F_v vanishes
+                    // at the middle, not across the part)
+                    double lu = 0.0, lv = 0.0;
+                    for (int a = 0; a < 3; ++a) {
+                        lu = std::max(lu, std::abs(m.fu[a]) + x.ru[a]);
+                        lv = std::max(lv, std::abs(m.fv[a]) + x.rv[a]);
+                    }
+                    double hu = X.hu, hv = X.hv;
+                    // Nearer child on top (depth first, front to back): its
+                    // middle's t on the linear model decides
+                    bool along_u = (lu + 1e-300) * hu >= (lv + 1e-300) * hv;
+                    double slope = dot(ray.d, along_u ? m.fu : m.fv);
+                    double sign = slope > 0 ? 1.0 : -1.0;  // the far child lies this way
+                    Part far_part = along_u ? Part{ X.mu + sign * 0.5 * hu, X.mv, 0.5 * hu, hv, c.t_lo }
+                                            : Part{ X.mu, X.mv + sign * 0.5 * hv, hu, 0.5 * hv, c.t_lo };
+                    Part near_part = along_u ? Part{ X.mu - sign * 0.5 * hu, X.mv, 0.5 * hu, hv, c.t_lo }
+                                             : Part{ X.mu, X.mv - sign * 0.5 * hv, hu, 0.5 * hv, c.t_lo };
+                    // A half the part's own model already clears costs no evaluation
+                    if (!cleared(pr, m, x, far_part, limit)) parts[n++] = far_part;
+                    if (!cleared(pr, m, x, near_part, limit)) parts[n++] = near_part;
+                } else {
+                    VECSURF_COUNT(stackfull);
+                }
+            }
+            // The next part (depth first); one that begins beyond the nearest root is done
+            do {
+                if (n == 0) return;
+                X = parts[--n];
+            } while (X.t > std::min(ray.maxt, h.t));
+            if (++visited > MaxBoxes) {
+                VECSURF_COUNT(overflow);
+                return;
+            }
+            VECSURF_COUNT(boxes);
+            x = local_model(pc, X.mu, X.mv, X.hu, X.hv, nullptr);
+            m = x.at;
+            if (!twice_differentiable(pc)) m = S.eval(X.mu, X.mv);  // F_u, F_v at the middle for the split, not the enclosures'
+            c = certify(pr, x);
+        }
+    }
+
+    /**
+     * Does the model of a part (F, F_u, F_v at its middle m, its remainder
+     * rem) already show that its sub-part Y holds no root, or none in
+     * [origin zone, limit]? For x in Y, G(x) = G(m) + J(m) (x - m) + R with
+     * |R| bounded by the part's remainder: if that cannot reach 0 (or t
+     * cannot reach the range), Y is cleared without evaluating F.
+     */
+    bool cleared(const PreparedRay &pr, const SurfacePoint &m, const LocalModel &x,
+                 const SearchPart &Y, double limit) const {
+        const double du = Y.mu - x.mu, dv = Y.mv - x.mv;
+        const Vec3 *rows[3] = { &pr.e1, &pr.e2, &pr.ray.d };
+        const Vec3 w = m.p - pr.ray.o;
+        for (int r = 0; r < 3; ++r) {
+            const Vec3 &n = *rows[r];
+            const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
+            const double s = an.x + an.y + an.z;
+            const double ju = dot(n, m.fu), jv = dot(n, m.fv);
+            const double g = dot(n, w) + ju * du + jv * dv;
+            const double spread = (std::abs(ju) * (Y.hu + x.eu) + std::abs(jv) * (Y.hv + x.ev) + dot(an, x.rem)) *
+                                      (1 + RectCertificate::Round) +
+                                  x.slack * s +
+                                  RectCertificate::Round * (std::abs(g) + s * (norm(w) + std::abs(ju * du) + std::abs(jv * dv)));
+            if (r < 2) {
+                if (std::abs(g) > spread) return true;
+            } else {
+                double t_lo = (g - spread) * pr.inv_dd, t_hi = (g + spread) * pr.inv_dd;
+                if (t_hi < pr.origin_zone || t_lo > limit) return true;
+            }
+        }
+        return false;
+    }
+
+    /// The one root of a part that proves exactly one: Newton from the
+    /// middle of K, kept in the part, then the simplified Newton step
+    /// x - Y G(x), a contraction there. A hit if it lies in [0, maxt] and the box.
+    bool polish(const PreparedRay &pr, const Piece &pc, double mu, double mv, double hu, double hv,
+                const RectCertificate &c, const Box &box, Hit &out) const {
+        const Surface &S = m_s[pc.surface];
+        const RayD &r = pr.ray;
+        const double u0 = mu - hu, u1 = mu + hu, v0 = mv - hv, v1 = mv + hv;
+        double u = clamp(mu + c.kc[0], u0, u1), v = clamp(mv + c.kc[1], v0, v1);
+        const double tol = 1e-9 * m_tree.scale;
+        bool converged = false;
+        SurfacePoint e;
+        for (int it = 0; it < 48 && !converged; ++it) {
+            VECSURF_COUNT(evals);
+            e = S.eval(u, v);
+            Vec3 w = e.p - r.o;
+            double g1 = dot(pr.e1, w), g2 = dot(pr.e2, w), du, dv;
+            double j11 = dot(pr.e1, e.fu), j12 = dot(pr.e1, e.fv), j21 = dot(pr.e2, e.fu),
+                   j22 = dot(pr.e2, e.fv), det = j11 * j22 - j12 * j21;
+            if (it < 8 && std::abs(det) > 0.0) {
+                du = (j12 * g2 - j22 * g1) / det;
+                dv = (j21 * g1 - j11 * g2) / det;
+            } else {
+                du = -(c.Y[0][0] * g1 + c.Y[0][1] * g2);
+                dv = -(c.Y[1][0] * g1 + c.Y[1][1] * g2);
+            }
+            double nu = clamp(u + du, u0, u1), nv = clamp(v + dv, v0, v1);
+            converged = std::abs(nu - u) * norm(e.fu) + std::abs(nv - v) * norm(e.fv) <= tol;
+            u = nu;
+            v = nv;
+        }
+        if (!converged) return false;
+        e = S.eval(u, v);
+        double t = dot(e.p - r.o, r.d) * pr.inv_dd;
+        if (!(t >= 0.0 && t <= r.maxt) || !contains(box, e.p, 0.0)) return false;
+        out.set(t, u, v, S);
+        return true;
+    }
 
     /// p in the box grown by `grow`.
     static bool contains(const Box &b, const Vec3 &p, double grow) {
@@ -369,13 +626,11 @@ private:
     }
 
     /// Newton from one seed; writes `out` where it hits. `patience`: how many
-    /// steps in a row may fail to lower the residual. `unique`: the ray
-    /// crosses the piece at most once, so a root predicted to lie outside
-    /// [0, maxt] or the domain settles the run early.
+    /// steps in a row may fail to lower the residual.
     Outcome newton(const PreparedRay &pr, const Piece &pc, std::pair<double, double> uv0,
-                   const Box &box, Hit &out, double patience, bool unique) const {
+                   const Box &box, Hit &out, double patience) const {
         const Surface &S = m_s[pc.surface];
-        Outcome st = run(pr, pc, chart_of(pc, S, false), uv0, box, out, patience, unique);
+        Outcome st = run(pr, pc, chart_of(pc, S, false), uv0, box, out, patience);
         if (pc.pole == NoPole || st.hit || st.elsewhere) return st;
         /* On a piece that reaches a collapsed edge, a run that found nothing may
            have been stopped by the edge itself, the root lying across the
@@ -384,15 +639,14 @@ private:
            apex the polar chart is not smooth, and its linearization cannot be
            trusted) */
         Hit across = out;
-        if (!run(pr, pc, chart_of(pc, S, true), uv0, box, across, patience, unique).hit) return st;
+        if (!run(pr, pc, chart_of(pc, S, true), uv0, box, across, patience).hit) return st;
         return run(pr, pc, chart_of(pc, S, false), { across.u_unwrapped, across.v_unwrapped }, box,
-                   out, patience, unique);
+                   out, patience);
     }
 
     /// One run of Newton's method in `chart`.
     Outcome run(const PreparedRay &pr, const Piece &pc, const Chart &chart,
-                std::pair<double, double> uv0, const Box &box, Hit &out, double patience,
-                bool unique) const {
+                std::pair<double, double> uv0, const Box &box, Hit &out, double patience) const {
         const RayD &r = pr.ray;
         VECSURF_COUNT(newton);
         const Surface &S = m_s[pc.surface];
@@ -405,7 +659,7 @@ private:
         double g = 0.0, g_best = std::numeric_limits<double>::infinity(), worse = 0.0;
         double t_last = std::numeric_limits<double>::quiet_NaN(), dt_last = t_last;
         int linear_steps = 0;  // steps in a row that closed in on a tangency linearly
-        bool converged = false, elsewhere = false, diverged = false, settled = false;
+        bool converged = false, elsewhere = false, diverged = false;
         for (int it = 0; it < MaxNewtonSteps; ++it) {
             VECSURF_COUNT(evals);
             chart.to_param(x, y, u, v);
@@ -452,24 +706,7 @@ private:
                 converged = true;
                 break;
             }
-            if (unique && free) {
-                /* Where the root will be: after this step Newton's error is at
-                   most about kappa step^2 (kappa bounds the piece's curvature;
-                   a factor 16 for safety). A root that is surely behind the
-                   origin (a ray spawned from the surface), beyond maxt, or
-                   outside the domain needs no more steps. */
-                double err = 16.0 * pc.kappa * step * step + 1e-7 * m_tree.scale;
-                Vec3 p1 = e.p + fx * dx + fy * dy;
-                double t1 = dot(p1 - r.o, r.d) * pr.inv_dd, tol = err / pr.len_d;
-                bool off_ray = t1 < -tol || t1 > r.maxt + tol;
-                if (err < 0.5 * step && (off_ray || !contains(box, p1, err))) {
-                    VECSURF_COUNT(beyond);
-                    elsewhere = true;
-                    settled = off_ray;
-                    break;
-                }
-            }
-            if (!unique) {
+            {
                 /* Within the cone of tangency Newton may close in on a tangency
                    only linearly (the Jacobian turns singular there), about
                    halving its error per step: a ray spawned from the surface
@@ -498,7 +735,6 @@ private:
         }
         Outcome o;
         o.elsewhere = elsewhere;
-        o.settled = settled;
         // Not converged: accept the last evaluated point only if it lies on the
         // ray to float precision (a root found while the step stayed large)
         if (elsewhere || diverged) return o;
@@ -511,15 +747,14 @@ private:
         if (!in_range) VECSURF_COUNT(beyond);
         else if (!in_box) VECSURF_COUNT(outside);
         o.elsewhere = !(in_range && in_box);
-        o.settled = unique && !in_range;
+        o.root = true;
+        o.u = ue;
+        o.v = ve;
+        o.t = t;
         if (o.elsewhere) return o;
         VECSURF_COUNT(hits);
         o.hit = true;
-        out.t = t;
-        out.u_unwrapped = ue;
-        out.v_unwrapped = ve;
-        out.u = Surface::wrap(ue, S.wrap_u, S.u_min, S.u_max);
-        out.v = Surface::wrap(ve, S.wrap_v, S.v_min, S.v_max);
+        out.set(t, ue, ve, S);
         return o;
     }
 

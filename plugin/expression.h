@@ -70,6 +70,12 @@ struct Program {
     /// once per row of constant u.)
     std::vector<uint8_t> uses_v;
     size_t size() const { return code.size(); }
+    /// Twice differentiable wherever it is defined: no abs, min, max.
+    bool smooth() const {
+        for (const Instr &in : code)
+            if (in.op == Op::Abs || in.op == Op::Min || in.op == Op::Max) return false;
+        return true;
+    }
 
     void mark_dependencies() {
         uses_v.assign(code.size(), 0);

@@ -117,10 +117,16 @@ public:
     /// around their mean?
     bool normals_spread(const uint32_t *idx, size_t count) const {
         double m[3] = { 0, 0, 0 };
-        for (size_t s = 0; s < count; ++s)
-            for (int a = 0; a < 3; ++a) m[a] += m_g.normal(idx[s])[a];
+        size_t regular = 0;
+        for (size_t s = 0; s < count; ++s) {
+            const float *nn = m_g.normal(idx[s]);
+            regular += !(nn[0] == 0 && nn[1] == 0 && nn[2] == 0);
+            for (int a = 0; a < 3; ++a) m[a] += nn[a];
+        }
         double len = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
-        if (!(len > 0)) return false;  // only singular samples: no normal to judge
+        if (regular == 0) return false;  // only singular samples: no normal to judge
+        // Normals that cancel (a sheet folded onto itself, F(u, v) = F(u, pi - v)) spread most
+        if (!(len > 1e-6 * (double) regular)) return true;
         double cos_max = std::cos(m_p.max_normal_angle);
         for (size_t s = 0; s < count; ++s) {
             const float *nn = m_g.normal(idx[s]);

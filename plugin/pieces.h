@@ -172,45 +172,66 @@ public:
             cos_min = std::min(cos_min, nn[0] * n0.x + nn[1] * n0.y + nn[2] * n0.z);
         }
 
-        /* Bounds of the surface over the piece's whole rectangle, which reaches
-           one grid step beyond its samples: the grid samples in it (some held
-           by other leaves), padded by how far a grid cell may bulge out of its
-           corners' box. A cell's sides are at most the margin long (the step
-           (8)) and the normal turns by at most m_o.normal_step() across it, so the
-           bulge is below margin * normal_step / 4: pad by twice that. Next to
-           a singular sample, where the turn is not measured, pad by the margin. */
-        Vec3 blo(1e300, 1e300, 1e300), bhi(-1e300, -1e300, -1e300);
-        double h0 = 1e300, h1 = -1e300;
-        bool near_singular = pc.singular;
-        for (int64_t k = k0 - 1; k <= k1 + 1; ++k)
-            for (int64_t l = l0 - 1; l <= l1 + 1; ++l) {
-                int64_t kk = S.wrap_u ? ((k % gr.nu) + gr.nu) % gr.nu
-                                      : std::min<int64_t>(std::max<int64_t>(k, 0), gr.nu - 1);
-                int64_t ll = S.wrap_v ? ((l % gr.nv) + gr.nv) % gr.nv
-                                      : std::min<int64_t>(std::max<int64_t>(l, 0), gr.nv - 1);
-                uint32_t i = (uint32_t) (gr.offset + (uint64_t) kk * gr.nv + (uint64_t) ll);
-                const float *nn = m_g.normal(i);
-                near_singular |= nn[0] == 0 && nn[1] == 0 && nn[2] == 0;
-                Vec3 p = m_g.sample_pos(i) + m_g.origin();
-                for (int a = 0; a < 3; ++a) {
-                    blo[a] = std::min(blo[a], p[a]);
-                    bhi[a] = std::max(bhi[a], p[a]);
-                }
-                double h = dot(n0, p);
-                h0 = std::min(h0, h);
-                h1 = std::max(h1, h);
+        /* Enclosures over the piece's whole rectangle X (interval.h): of F by
+           the mean-value form F(c) + F_u(X) (u - cu) + F_v(X) (v - cv) met
+           with F(X) itself, so that the box and the slab hold every point of
+           the piece, however it folds between the samples; and bounds of the
+           second derivatives, which the certificates of the iteration read. */
+        RectBounds rb = S.bound(pc.u0, pc.u1, pc.v0, pc.v1);
+        Interval du(-0.5 * (pc.u1 - pc.u0), 0.5 * (pc.u1 - pc.u0)),
+                 dv(-0.5 * (pc.v1 - pc.v0), 0.5 * (pc.v1 - pc.v0));
+        Vec3 muu, muv, mvv;
+        S.second_bounds(pc.u0, pc.u1, pc.v0, pc.v1, muu, muv, mvv);
+        // Across a seam where F_u or F_v jumps, Taylor's bound does not hold
+        bool across_u = S.wrap_u && (pc.u0 < S.u_min || pc.u1 > S.u_max),
+             across_v = S.wrap_v && (pc.v0 < S.v_min || pc.v1 > S.v_max);
+        if ((across_u && !S.seam_smooth_u) || (across_v && !S.seam_smooth_v))
+            muu = muv = mvv = Vec3(Interval::entire().hi, Interval::entire().hi, Interval::entire().hi);
+        for (int a = 0; a < 3; ++a) {
+            (&pc.muu.x)[a] = round_up(muu[a]);
+            (&pc.muv.x)[a] = round_up(muv[a]);
+            (&pc.mvv.x)[a] = round_up(mvv[a]);
+        }
+        // F(c) as evaluated carries rounding errors of its own
+        const double slack = 1e-12 * m_tree.scale;
+        Box fbox;
+        Interval h(dot(n0, c.p));
+        Interval hn_u(0.0), hn_v(0.0);
+        /* ... and by Taylor's form F(c) + F_u(c) (u - cu) + F_v(c) (v - cv)
+           + R, |R| <= (M_uu hu^2 + 2 M_uv hu hv + M_vv hv^2) / 2, where the
+           second derivatives are bounded: half the mean-value form's spread */
+        const double ru = du.hi, rv = dv.hi;  // the rectangle's half sides
+        Vec3 rem = (muu * (ru * ru) + muv * (2.0 * ru * rv) + mvv * (rv * rv)) * (0.5 * (1 + 1e-12));
+        for (int a = 0; a < 3; ++a) {
+            Interval mv = Interval(c.p[a]) + rb.fu[a] * du + rb.fv[a] * dv;
+            Interval f = meet(mv, rb.p[a]);
+            if (std::isfinite(rem[a])) {
+                double spread = (std::abs(c.fu[a]) * ru + std::abs(c.fv[a]) * rv) * (1 + 1e-12) + rem[a];
+                f = meet(f, Interval(c.p[a] - spread, c.p[a] + spread));
             }
-        double m = m_tree.margin;
-        double pad = near_singular ? m : std::min(m, m * (0.5 * m_o.normal_step() + 1e-3)) +
-                                             1e-7 * m_tree.scale;
-        pc.aabb = Boxf(Box{ blo, bhi }.expanded(pad));
-        pc.h0 = round_down(h0 - pad);
-        pc.h1 = round_up(h1 + pad);
+            fbox.lo[a] = f.lo - slack;
+            fbox.hi[a] = f.hi + slack;
+            hn_u += rb.fu[a] * n0[a];
+            hn_v += rb.fv[a] * n0[a];
+        }
+        Interval hp(0.0);
+        for (int a = 0; a < 3; ++a) hp += rb.p[a] * n0[a];
+        h = meet(h + hn_u * du + hn_v * dv, hp);
+        if (std::isfinite(rem.x + rem.y + rem.z)) {
+            double hc = dot(n0, c.p), spread = (std::abs(dot(n0, c.fu)) * ru + std::abs(dot(n0, c.fv)) * rv) * (1 + 1e-12) +
+                                               std::abs(n0.x) * rem.x + std::abs(n0.y) * rem.y + std::abs(n0.z) * rem.z;
+            h = meet(h, Interval(hc - spread - 1e-12 * std::abs(hc), hc + spread + 1e-12 * std::abs(hc)));
+        }
+        pc.aabb = Boxf(fbox);
+        pc.h0 = round_down(h.lo - slack);
+        pc.h1 = round_up(h.hi + slack);
+        Interval nx = rb.fu[1] * rb.fv[2] - rb.fu[2] * rb.fv[1],
+                 ny = rb.fu[2] * rb.fv[0] - rb.fu[0] * rb.fv[2],
+                 nz = rb.fu[0] * rb.fv[1] - rb.fu[1] * rb.fv[0];
+        pc.may_vanish = nx.contains(0.0) && ny.contains(0.0) && nz.contains(0.0);
         // Between samples the normal turns by at most about one grid step more
         double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_o.normal_step();
         pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? round_up(std::sin(widest)) : 1.f;
-        double half = 0.5 * norm(hi - lo);
-        pc.kappa = half > 0 ? round_up((widest + m_o.normal_step()) / half) : 0.f;
         return pc;
     }
 

@@ -12,6 +12,7 @@
 
 #include "bezier.h"
 #include "expression.h"
+#include "interval.h"
 #include "lanes.h"
 
 #include <algorithm>
@@ -99,6 +100,16 @@ template <typename T> struct SurfacePointT {
 using SurfacePoint = SurfacePointT<double>;
 
 
+/// Enclosures of F, F_u, F_v over a parameter rectangle, in world space.
+struct RectBounds {
+    Interval p[3], fu[3], fv[3];
+};
+
+/// ... and of F_uu, F_uv, F_vv.
+struct RectBounds2 {
+    Interval uu[3], uv[3], vv[3];
+};
+
 /// ... and its second derivatives.
 struct SurfacePoint2 : SurfacePoint {
     Vec3 fuu, fuv, fvv;
@@ -117,6 +128,9 @@ struct Surface {
     double u_min = 0, u_max = 1, v_min = 0, v_max = 1;
     double to_world[3][4] = { { 1, 0, 0, 0 }, { 0, 1, 0, 0 }, { 0, 0, 1, 0 } };
     bool wrap_u = false, wrap_v = false;  ///< F(u_min, v) == F(u_max, v), ...
+    /// F_u and F_v agree across the seam of a wrapping parameter (F is C^1
+    /// there: the certificates' Taylor bounds may cross it)
+    bool seam_smooth_u = true, seam_smooth_v = true;
     /// Edges collapsed to one point (a pole, an apex, a patch's degenerate
     /// row), numbered as Edge; and the angle the other parameter sweeps there
     /// (about its tangent plane: 2 pi at a sphere's pole, pi/2 at a patch's
@@ -171,6 +185,188 @@ struct Surface {
         return to_world_point(out);
     }
     static constexpr size_t StackRegisters = 48;
+
+    /// Enclosures of F, F_u, F_v over [u0, u1] x [v0, v1] (unwrapped: a
+    /// rectangle across the seam of a wrapping parameter is evaluated in its
+    /// two parts, each mapped into the range).
+    RectBounds bound(double u0, double u1, double v0, double v1) const {
+        Interval us[2], vs[2];
+        int nu = wrapped_parts(u0, u1, wrap_u, u_min, u_max, us),
+            nv = wrapped_parts(v0, v1, wrap_v, v_min, v_max, vs);
+        RectBounds r;
+        bool first = true;
+        for (int i = 0; i < nu; ++i)
+            for (int j = 0; j < nv; ++j) {
+                RectBounds b = bound_in_range(us[i], vs[j]);
+                for (int a = 0; a < 3; ++a) {
+                    r.p[a] = first ? b.p[a] : hull(r.p[a], b.p[a]);
+                    r.fu[a] = first ? b.fu[a] : hull(r.fu[a], b.fu[a]);
+                    r.fv[a] = first ? b.fv[a] : hull(r.fv[a], b.fv[a]);
+                }
+                first = false;
+            }
+        return r;
+    }
+
+    /// [lo, hi] as one or two intervals inside [mn, mx] (when it wraps).
+    static int wrapped_parts(double lo, double hi, bool wraps, double mn, double mx, Interval out[2]) {
+        if (!wraps) {
+            out[0] = { std::max(lo, mn), std::min(hi, mx) };
+            return 1;
+        }
+        double period = mx - mn;
+        if (hi - lo >= period) { out[0] = { mn, mx }; return 1; }
+        double k = std::floor((lo - mn) / period);
+        lo -= k * period;
+        hi -= k * period;
+        if (hi <= mx) { out[0] = { lo, hi }; return 1; }
+        out[0] = { lo, mx };
+        out[1] = { mn, std::min(mx, hi - period) };
+        return 2;
+    }
+
+    RectBounds bound_in_range(const Interval &u, const Interval &v) const {
+        using J = Jet<Interval, 1, IntervalMath>;
+        J out[3];
+        if (is_patch) return bound_patch(u, v);
+        if (program.size() <= StackRegisters) {
+            J regs[StackRegisters];
+            evaluate<1, IntervalMath>(program, u, v, regs, out);
+        } else {
+            thread_local std::vector<J> regs;
+            if (regs.size() < program.size()) regs.resize(program.size());
+            evaluate<1, IntervalMath>(program, u, v, regs.data(), out);
+        }
+        RectBounds r;
+        for (int i = 0; i < 3; ++i) {
+            const double *m = to_world[i];
+            r.p[i] = out[0].v * m[0] + out[1].v * m[1] + out[2].v * m[2] + Interval(m[3]);
+            r.fu[i] = out[0].du * m[0] + out[1].du * m[1] + out[2].du * m[2];
+            r.fv[i] = out[0].dv * m[0] + out[1].dv * m[1] + out[2].dv * m[2];
+        }
+        return r;
+    }
+
+    /// Bounds of |F_uu|, |F_uv|, |F_vv|, coordinate by coordinate, over
+    /// [u0, u1] x [v0, v1]; +inf where F is not twice differentiable (abs,
+    /// min, max) or they cannot be bounded.
+    void second_bounds(double u0, double u1, double v0, double v1, Vec3 &muu, Vec3 &muv, Vec3 &mvv) const {
+        const double inf = std::numeric_limits<double>::infinity();
+        muu = muv = mvv = Vec3();
+        if (!is_patch && !program.smooth()) { muu = muv = mvv = Vec3(inf, inf, inf); return; }
+        Interval us[2], vs[2];
+        int nu = wrapped_parts(u0, u1, wrap_u, u_min, u_max, us),
+            nv = wrapped_parts(v0, v1, wrap_v, v_min, v_max, vs);
+        for (int i = 0; i < nu; ++i)
+            for (int j = 0; j < nv; ++j) {
+                RectBounds2 b = is_patch ? bound2_patch(us[i], vs[j]) : bound2_program(us[i], vs[j]);
+                for (int a = 0; a < 3; ++a) {
+                    muu[a] = std::max(muu[a], b.uu[a].mag());
+                    muv[a] = std::max(muv[a], b.uv[a].mag());
+                    mvv[a] = std::max(mvv[a], b.vv[a].mag());
+                }
+            }
+        for (int a = 0; a < 3; ++a) {
+            if (!std::isfinite(muu[a])) muu[a] = inf;
+            if (!std::isfinite(muv[a])) muv[a] = inf;
+            if (!std::isfinite(mvv[a])) mvv[a] = inf;
+        }
+    }
+
+    RectBounds2 to_world2(const Interval uu[3], const Interval uv[3], const Interval vv[3]) const {
+        RectBounds2 r;
+        for (int i = 0; i < 3; ++i) {
+            const double *m = to_world[i];
+            r.uu[i] = uu[0] * m[0] + uu[1] * m[1] + uu[2] * m[2];
+            r.uv[i] = uv[0] * m[0] + uv[1] * m[1] + uv[2] * m[2];
+            r.vv[i] = vv[0] * m[0] + vv[1] * m[1] + vv[2] * m[2];
+        }
+        return r;
+    }
+
+    RectBounds2 bound2_program(const Interval &u, const Interval &v) const {
+        using J = Jet<Interval, 2, IntervalMath>;
+        J out[3];
+        thread_local std::vector<J> regs;
+        if (regs.size() < program.size()) regs.resize(program.size());
+        evaluate<2, IntervalMath>(program, u, v, regs.data(), out);
+        Interval uu[3] = { out[0].uu, out[1].uu, out[2].uu }, uv[3] = { out[0].uv, out[1].uv, out[2].uv },
+                 vv[3] = { out[0].vv, out[1].vv, out[2].vv };
+        return to_world2(uu, uv, vv);
+    }
+
+    /// A patch's second derivatives over a part: hulls of the second
+    /// differences of the part's control net.
+    RectBounds2 bound2_patch(const Interval &u, const Interval &v) const {
+        const int m = patch.deg_u, n = patch.deg_v, row = 3 * (n + 1);
+        std::vector<double> q = bezier_subpatch(patch, u.lo, u.hi, v.lo, v.hi);
+        const double wu = std::max(u.hi - u.lo, 1e-300), wv = std::max(v.hi - v.lo, 1e-300);
+        const double suu = m * (m - 1) / (wu * wu), suv = m * n / (wu * wv), svv = n * (n - 1) / (wv * wv);
+        Interval uu[3], uv[3], vv[3];
+        double mag = 0;
+        for (double x : q) mag = std::max(mag, std::abs(x));
+        for (int a = 0; a < 3; ++a) {
+            double lo[3] = { 0, 0, 0 }, hi[3] = { 0, 0, 0 };
+            bool first[3] = { true, true, true };
+            auto add = [&](int k, double x) {
+                lo[k] = first[k] ? x : std::min(lo[k], x);
+                hi[k] = first[k] ? x : std::max(hi[k], x);
+                first[k] = false;
+            };
+            auto Q = [&](int i, int j) { return q[i * row + 3 * j + a]; };
+            for (int i = 0; i <= m; ++i)
+                for (int j = 0; j <= n; ++j) {
+                    if (i + 2 <= m) add(0, (Q(i + 2, j) - 2 * Q(i + 1, j) + Q(i, j)) * suu);
+                    if (i + 1 <= m && j + 1 <= n)
+                        add(1, (Q(i + 1, j + 1) - Q(i + 1, j) - Q(i, j + 1) + Q(i, j)) * suv);
+                    if (j + 2 <= n) add(2, (Q(i, j + 2) - 2 * Q(i, j + 1) + Q(i, j)) * svv);
+                }
+            // the subdivision's roundings, far below this
+            double e[3] = { 1e-12 * mag * suu, 1e-12 * mag * suv, 1e-12 * mag * svv };
+            uu[a] = { lo[0] - e[0], hi[0] + e[0] };
+            uv[a] = { lo[1] - e[1], hi[1] + e[1] };
+            vv[a] = { lo[2] - e[2], hi[2] + e[2] };
+        }
+        return to_world2(uu, uv, vv);
+    }
+
+    /// A patch over [u] x [v]: the hulls of the part's control net and of its
+    /// differences (tighter than intervals through the Bernstein basis).
+    RectBounds bound_patch(const Interval &u, const Interval &v) const {
+        const int m = patch.deg_u, n = patch.deg_v, row = 3 * (n + 1);
+        std::vector<double> q = bezier_subpatch(patch, u.lo, u.hi, v.lo, v.hi);
+        Interval p[3], fu[3], fv[3];
+        const double su = m / std::max(u.hi - u.lo, 1e-300), sv = n / std::max(v.hi - v.lo, 1e-300);
+        for (int a = 0; a < 3; ++a) {
+            p[a] = Interval(q[a]);
+            fu[a] = Interval(m > 0 ? (q[row + a] - q[a]) * su : 0.0);
+            fv[a] = Interval(n > 0 ? (q[3 + a] - q[a]) * sv : 0.0);
+        }
+        for (int i = 0; i <= m; ++i)
+            for (int j = 0; j <= n; ++j)
+                for (int a = 0; a < 3; ++a) {
+                    double x = q[i * row + 3 * j + a];
+                    p[a] = hull(p[a], Interval(x));
+                    if (i < m) fu[a] = hull(fu[a], Interval((q[(i + 1) * row + 3 * j + a] - x) * su));
+                    if (j < n) fv[a] = hull(fv[a], Interval((q[i * row + 3 * (j + 1) + a] - x) * sv));
+                }
+        // The subdivision's roundings: far below this
+        double mag = 0;
+        for (int a = 0; a < 3; ++a) mag = std::max({ mag, p[a].mag() });
+        double e = 1e-13 * mag + 1e-300, eu = e * su * 2, ev = e * sv * 2;
+        RectBounds r;
+        for (int i = 0; i < 3; ++i) {
+            const double *M = to_world[i];
+            r.p[i] = Interval(M[3]);
+            r.fu[i] = r.fv[i] = Interval(0.0);
+            for (int a = 0; a < 3; ++a) {
+                r.p[i] += Interval(p[a].lo - e, p[a].hi + e) * M[a];
+                r.fu[i] += (m > 0 ? Interval(fu[a].lo - eu, fu[a].hi + eu) : Interval(0.0)) * M[a];
+                r.fv[i] += (n > 0 ? Interval(fv[a].lo - ev, fv[a].hi + ev) : Interval(0.0)) * M[a];
+            }
+        }
+        return r;
+    }
 
     /// Rows of constant u: begin_row(u) once, then eval_in_row(v) for each v
     /// (the parts of F that do not depend on v are computed once).
@@ -243,6 +439,17 @@ struct Surface {
         double diag = norm(hi - lo);
         wrap_u = gap_u <= 1e-9 * diag;
         wrap_v = gap_v <= 1e-9 * diag;
+        seam_smooth_u = seam_smooth_v = true;
+        for (int i = 0; i < n; ++i) {
+            double t = (double) i / (n - 1);
+            double u = u_min + t * (u_max - u_min), v = v_min + t * (v_max - v_min);
+            SurfacePoint a = eval(u_min, v), b = eval(u_max, v), c = eval(u, v_min), d = eval(u, v_max);
+            auto same = [](const Vec3 &x, const Vec3 &y) {
+                return norm(x - y) <= 1e-6 * (norm(x) + norm(y)) + 1e-300;
+            };
+            seam_smooth_u &= same(a.fu, b.fu) && same(a.fv, b.fv);
+            seam_smooth_v &= same(c.fu, d.fu) && same(c.fv, d.fv);
+        }
         for (int k = 0; k < 4; ++k) {
             collapsed[k] = spread[k] <= 1e-9 * diag && std::isfinite(sweep[k]) && sweep[k] > 0;
             if (!collapsed[k]) sweep[k] = 0;

@@ -31,7 +31,10 @@ with a step set by the angular error ``gamma`` and the viewing distance
 ``min_distance``, the samples are sorted into an octree of box domains, a domain is
 split until the surface has at most one extremum along each axis inside it, face
 neighbours are added so that no domain is missed, and inside each domain a Newton
-iteration solves o + t d = F(u, v).
+iteration solves o + t d = F(u, v). Each piece's answer is proved by interval
+Newton (Krawczyk's test on bounds of the derivatives, with a subdividing search
+where it cannot decide), so that the hit is the nearest root on any C^1 surface
+(docs/robustness.md states the guarantee and its limits).
 
 .. pluginparameters::
 
@@ -333,6 +336,10 @@ public:
         m_encoding = std::make_unique<vecsurf::HitEncoding>(surfaces.size());
         m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
         m_surface_area = m_area_cells.total;
+        if (!(m_surface_area > 0) || !std::isfinite(m_surface_area))
+            Throw("vectorsurface: the surface has no area (F_u x F_v = 0 everywhere on its "
+                  "ranges: x, y and z describe a curve or a point, not a surface); check "
+                  "that x, y and z depend on both u and v");
         m_interaction.upload(surfaces);
         m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
         m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);
@@ -787,6 +794,9 @@ public:
             << " evals " << vecsurf::counters.evals << " hits " << vecsurf::counters.hits
             << " fails " << vecsurf::counters.fails << " beyond " << vecsurf::counters.beyond
             << " outside " << vecsurf::counters.outside
+            << " excluded " << vecsurf::counters.excluded << " searches "
+            << vecsurf::counters.searches << " boxes " << vecsurf::counters.boxes << " tiny "
+            << vecsurf::counters.tiny << " overflow " << vecsurf::counters.overflow
             << "," << std::endl
 #endif
             << "  to_world = " << string::indent(m_to_world, 13) << "," << std::endl

@@ -166,6 +166,19 @@ def cmd_bench(args) -> int:
     return bench.run(args)
 
 
+def cmd_holes(args) -> int:
+    from vecsurf import holes
+
+    _set_variant(args.variant)
+    return holes.run(args)
+
+
+def cmd_fuzz(args) -> int:
+    from vecsurf import fuzz
+
+    return fuzz.run(args)
+
+
 def cmd_study(args) -> int:
     from vecsurf import study
 
@@ -256,6 +269,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: diffuse and textured, normal-mapped scenes rendered with the "
                    "interaction computed on demand against compute_all (every field always)")
     s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser(
+        "holes", help="hunt for holes: random rays against fine meshes of a catalog of hard "
+        "surfaces and of random smooth ones",
+        description="For every catalog surface (pinch points, crossing sheets, cusps, apices, "
+        "poles, minimal and one-sided surfaces), random rays against a fine mesh made by numpy "
+        "and polished by Newton in float64. A hole: a firm truth hit (|cos| >= 0.05) that the "
+        "shape misses or hits farther by more than 1e-4 of the diagonal. Exit status 1 if any.")
+    s.add_argument("--rays", type=_count(1), default=30_000, help="rays per catalog surface (default: 30000)")
+    s.add_argument("--mesh-res", type=_count(16), default=1000, help="mesh cells per side (default: 1000)")
+    s.add_argument("--only", nargs="*", help="catalog names (default: all; none with --random alone)")
+    s.add_argument("--random", type=_count(0), default=0,
+                   help="also this many random smooth surfaces, 2 000 rays each against 700 x 700 meshes")
+    s.add_argument("--seed", type=_count(0), default=0)
+    s.add_argument("--markdown", help="also write the catalog's table (Markdown) to this file")
+    s.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
+    s.set_defaults(func=cmd_holes)
+
+    s = sub.add_parser(
+        "fuzz", help="load random expressions and ranges: no crash, no hang, clear refusals",
+        description="Random surfaces of the surface language (every function, random ranges, "
+        "some reversed), each loaded in a worker process: every load must end within 10 s "
+        "with a tree or with an error that names the cause. Exit status 1 otherwise.")
+    s.add_argument("--count", type=_count(1), default=10_000, help="expressions (default: 10000)")
+    s.add_argument("--seed", type=_count(0), default=0)
+    s.add_argument("--gamma", type=float, help="gamma of every shape (default: the shape's default)")
+    s.set_defaults(func=cmd_fuzz)
 
     s = sub.add_parser(
         "study", help="what accuracy costs in time: tree settings against meshes, as CSV, "
