@@ -97,16 +97,14 @@ struct Piece {
     Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre
     Vec3f fuu, fuv, fvv;        ///< with these, a Taylor model of F for the seeds
     Vec3f n0;                   ///< mean unit normal (zero if undefined)
-    float sin_spread;           ///< sine of the widest angle between a normal and n0
-    bool singular;              ///< holds samples where F_u x F_v = 0 (a pole, an apex)
     uint8_t pole;               ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
     float h0, h1;               ///< n0 . F over the piece (an enclosure)
     Boxf aabb;                  ///< F over the piece's rectangle (an enclosure)
-    /// Bounds of |F_uu|, |F_uv|, |F_vv|, coordinate by coordinate, over the
-    /// rectangle, for the certificates of the iteration; +inf where F is not
-    /// twice differentiable there (abs, min, max) or they are unbounded
-    Vec3f muu, muv, mvv;
-    bool may_vanish;            ///< F_u x F_v may vanish in the rectangle
+    /// Enclosures of F_uu, F_uv, F_vv over the rectangle, coordinate by
+    /// coordinate (lo, hi), for the certificates of the iteration; the whole
+    /// line where F is not twice differentiable there (abs, min, max)
+    Vec3f uu_lo, uu_hi, uv_lo, uv_hi, vv_lo, vv_hi;
+    bool twice_differentiable;  ///< those enclosures are finite
 };
 
 /// Child c (bit a set: upper half along axis a) of a box split through its centre.

@@ -7,12 +7,12 @@
     iteration solves o + t d = F(u, v) as two equations in (u, v): the ray is
     the intersection of two planes with normals e1, e2 perpendicular to d, and
     Newton's method drives (e1 . (F - o), e2 . (F - o)) to zero (Kajiya's
-    formulation). Seeds are points of the ray inside the piece's bounds,
-    mapped to (u, v) on the piece's quadratic Taylor model: the middle first,
-    then the entry or the exit when that run fails. A ray steeper than the
-    piece's normal cone crosses it at most once; other rays get up to three
-    roots, looking for a nearer one after each. The nearest root inside the
-    domain and the ray's [0, maxt] is kept.
+    formulation), from a seed on the piece's quadratic Taylor model. What
+    Newton finds is then proved the piece's nearest root, or proved absent
+    (root_certificate.h), cheapest proof first: the side of the tangent plane
+    at Newton's point that a convex part keeps to, then the certificate of
+    the whole rectangle (Krawczyk), then a search of the rectangle that
+    splits it until every part is proved.
 
     All of it runs on one ray at a time, in double precision: the tasks of a
     ray packet do not fill SIMD lanes (docs/performance.md says what was
@@ -34,7 +34,9 @@ struct Counters {
     uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fails = 0, packets = 0,
              lanes = 0, beyond = 0, outside = 0, nodes = 0,  ///< packets: calls, lanes: rays
              excluded = 0, searches = 0, boxes = 0, tiny = 0, overflow = 0, stackfull = 0,
-             search_regular = 0, search_unknown_hit = 0;  ///< certificates
+             search_regular = 0, search_unknown_hit = 0,
+             whole_unique = 0, whole_at_most_one = 0, whole_unknown = 0,
+             plane_settled = 0, plane_nearest = 0;  ///< certificates
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -196,10 +198,13 @@ public:
     /// root is the nearest over its pieces (the walk visits each;
     /// tree_traversal.h). With `any_hit` (shadow rays) the first root found.
     ///
-    /// The answer is proved (root_certificate.h): the piece's rectangle is
-    /// shown free of roots, or to hold at most one (then Newton's root is
-    /// it), or it is split until every part is one of these, nearest parts
-    /// first, so that no root nearer than the one returned is left.
+    /// The answer is proved (root_certificate.h): Newton's root has no
+    /// nearer one on the piece because the piece keeps to the far side of
+    /// its tangent plane there, or the rectangle holds at most one root; a
+    /// ray leaving the piece's convex side has none; otherwise the rectangle
+    /// is split until every part is shown free of roots or to hold exactly
+    /// one, nearest parts first, so that no root nearer than the one
+    /// returned is left.
     Hit intersect_piece(const PreparedRay &pr, const Piece &pc, const Box &box,
                         bool any_hit = false) const {
         const RayD &ray = pr.ray;
@@ -218,34 +223,62 @@ public:
         clip_slab(ray, pc, pa, pb, m_tree.margin);
         VECSURF_COUNT(pieces);
 
+        /* Newton first: most rays that reach a piece meet it where it keeps
+           to one side of its tangent plane, which proves the root found the
+           piece's nearest (or that a ray leaving it has none) at no cost */
+        // Where along the ray the piece's box lies (every root of it is there)
+        Range box_t{ 0.0, ray.maxt };
+        clip_box(ray, pr.inv_d, pc.aabb, box_t.lo, box_t.hi);
+        box_t.lo -= pr.separation;
+        box_t.hi += pr.separation;
+        Model model(pr, pc);
+        if (pa <= pr.origin_zone && pc.twice_differentiable) {
+            /* A ray that starts at the piece (spawned from it): the tangent
+               plane where the model puts the origin, one evaluation, shows
+               whether the piece falls away from the ray there (convex) */
+            Outcome at;
+            std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0);
+            VECSURF_COUNT(evals);
+            at.last = m_s[pc.surface].eval(at.last_u, at.last_v);
+            at.evaluated = true;
+            if (nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
+        }
+        Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, 2.0);
+        if (nearest_by_tangent_plane(pr, pc, st, h, box_t)) return h;
+
         // The whole rectangle, from the enclosures the piece keeps: no formula evaluated
+        const Box everywhere{ Vec3(-Inf, -Inf, -Inf), Vec3(Inf, Inf, Inf) };
         RectCertificate whole = certify_piece(pr, pc);
-        if (whole.verdict == RectCertificate::NoRoot || whole.t_hi < 0.0 || whole.t_lo > ray.maxt) {
+        if (whole.verdict == RectCertificate::NoRoot || whole.t_hi < pr.origin_zone || whole.t_lo > ray.maxt) {
             VECSURF_COUNT(excluded);
-            h.settled = true;  // no root of this piece in [0, maxt], in any domain
+            h.single = true;
+            h.settled = !h.valid();  // a root Newton found beyond the rectangle is still one
             return h;
         }
         const bool single = whole.verdict != RectCertificate::Unknown;
+#if defined(VECSURF_COUNTERS)
+        if (whole.verdict == RectCertificate::Unique) ++counters.whole_unique;
+        else if (single) ++counters.whole_at_most_one;
+        else ++counters.whole_unknown;
+#endif
         h.single = single;
-        Model model(pr, pc);
-        const double patience = single ? 2.0 : 4.0;
-        Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, patience);
-        // More seeds only where one root settles the piece: elsewhere the
-        // search follows anyway, and one root found is enough to prune it
-        for (double ts : { pa, pb }) {
-            if (!single || st.root) break;
-            st = newton(pr, pc, model.seed(ray, pc, ts), box, h, patience);
-        }
         if (single && st.root && in_rect(pc, st.u, st.v)) {
             /* The ray crosses the rectangle at most once, and Newton found
                that crossing: the piece's root, whichever domain's box holds it */
-            if (st.t >= 0.0 && st.t <= ray.maxt && !st.hit) {
-                h.set(st.t, st.u, st.v, m_s[pc.surface]);
-            }
+            if (st.t >= 0.0 && st.t <= ray.maxt && !st.hit) h.set(st.t, st.u, st.v, m_s[pc.surface]);
             h.settled = !h.valid();
             return h;
         }
         if (any_hit && st.hit) return h;
+        if (whole.verdict == RectCertificate::Unique) {
+            // Exactly one root, in K: the simplified Newton step contracts to it
+            Hit r;
+            const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
+            if (polish(pr, pc, pc.cu, pc.cv, hu, hv, whole, everywhere, r) && r.t < h.t) h = r;
+            h.single = true;
+            h.settled = !h.valid();
+            return h;
+        }
 #if defined(VECSURF_COUNTERS)
         if (single) ++counters.search_regular;
         else if (st.hit) ++counters.search_unknown_hit;
@@ -254,7 +287,6 @@ public:
            the whole rectangle, whichever domain's box holds a root (a root is
            a root), so that the piece is done with for this ray in every
            domain that holds it */
-        const Box everywhere{ Vec3(-Inf, -Inf, -Inf), Vec3(Inf, Inf, Inf) };
         search(pr, pc, everywhere, whole, h, any_hit);
         h.single = true;
         h.settled = !h.valid();
@@ -335,10 +367,65 @@ private:
     struct Outcome {
         bool hit = false, elsewhere = false, root = false;
         double u = 0.0, v = 0.0, t = 0.0;
+        /// The last point evaluated (finite: `evaluated`), (u, v) there (unwrapped)
+        SurfacePoint last;
+        double last_u = 0.0, last_v = 0.0;
+        bool evaluated = false;
     };
+
+    struct Range { double lo, hi; };
 
     static bool in_rect(const Piece &pc, double u, double v) {
         return u >= pc.u0 && u <= pc.u1 && v >= pc.v0 && v <= pc.v1;
+    }
+
+    /**
+     * Newton's root (or where it ended) settles the piece when the piece
+     * keeps to one side of the tangent plane there (root_certificate.h): no
+     * root of the rectangle lies nearer than that plane allows. Either none
+     * is left in [origin zone, maxt] (a ray leaving a convex part), or the
+     * root found is the piece's nearest (a ray entering one). No evaluation:
+     * F, F_u, F_v at Newton's last point.
+     */
+    bool nearest_by_tangent_plane(const PreparedRay &pr, const Piece &pc, const Outcome &st, Hit &h,
+                                  const Range &box_t) const {
+        if (!pc.twice_differentiable || !st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
+        const Surface &S = m_s[pc.surface];
+        const RayD &ray = pr.ray;
+        const double res = 1e-7 * m_tree.scale, slack = 1e-12 * m_tree.scale;
+        const double eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(st.last.fu) + 1e-300)),
+                     ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(st.last.fv) + 1e-300));
+        const double du = std::max(st.last_u - pc.u0, pc.u1 - st.last_u) + eu,
+                     dv = std::max(st.last_v - pc.v0, pc.v1 - st.last_v) + ev;
+        // Every root of the rectangle lies in the piece's box
+        double t_lo = box_t.lo, t_hi = box_t.hi;
+        bool possible = RectCertificate::tangent_plane(ray.o, ray.d, st.last, du, dv, slack, &pc.uu_lo, t_lo, t_hi);
+        if (possible && t_hi >= pr.origin_zone && !st.root) {
+            /* A run that found no root ends about where the ray passes
+               closest: the plane through the ray's direction there, which a
+               ray passing a convex part keeps to the outer side of */
+            Vec3 n = cross(st.last.fu, st.last.fv);
+            n = n - ray.d * (dot(n, ray.d) * pr.inv_dd);
+            t_lo = box_t.lo;
+            t_hi = box_t.hi;
+            possible = RectCertificate::plane_bound(n, ray.o, ray.d, st.last, du, dv, slack, &pc.uu_lo, t_lo, t_hi);
+        }
+        if (!possible || t_hi < pr.origin_zone || t_lo > std::min(ray.maxt, h.t)) {
+            VECSURF_COUNT(plane_settled);
+            if (!possible || t_hi < pr.origin_zone) h = Hit();
+            h.single = true;
+            h.settled = !h.valid();
+            return true;
+        }
+        // The root found, with nothing nearer (but within float resolution)
+        if (st.root && st.t >= pr.origin_zone && st.t <= ray.maxt && t_lo >= st.t - pr.separation) {
+            VECSURF_COUNT(plane_nearest);
+            if (!st.hit) h.set(st.t, st.u, st.v, S);
+            h.single = true;
+            h.settled = false;
+            return true;
+        }
+        return false;
     }
 
     /// What is known of F over X = [mu +- hu] x [mv +- hv] of piece pc
@@ -352,10 +439,16 @@ private:
         LocalModel x;
         x.mu = mu; x.mv = mv; x.hu = hu; x.hv = hv;
         x.slack = 1e-12 * m_tree.scale;
-        if (twice_differentiable(pc)) {
+        if (pc.twice_differentiable) {
             x.at = at ? *at : S.eval(mu, mv);
             edge_tolerance(x, S);
-            const Vec3 muu = pc.muu, muv = pc.muv, mvv = pc.mvv;
+            x.second = &pc.uu_lo;
+            Vec3 muu, muv, mvv;
+            for (int a = 0; a < 3; ++a) {
+                muu[a] = std::max(-pc.uu_lo[a], pc.uu_hi[a]);
+                muv[a] = std::max(-pc.uv_lo[a], pc.uv_hi[a]);
+                mvv[a] = std::max(-pc.vv_lo[a], pc.vv_hi[a]);
+            }
             x.ru = muu * hu + muv * hv;
             x.rv = muv * hu + mvv * hv;
             x.rem = (muu * (hu * hu) + muv * (2.0 * hu * hv) + mvv * (hv * hv)) * 0.5;
@@ -383,11 +476,6 @@ private:
         const double res = 1e-7 * m_tree.scale;
         x.eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(x.at.fu) + 1e-300));
         x.ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(x.at.fv) + 1e-300));
-    }
-
-    static bool twice_differentiable(const Piece &pc) {
-        return std::isfinite(pc.muu.x + pc.muu.y + pc.muu.z + pc.muv.x + pc.muv.y + pc.muv.z +
-                             pc.mvv.x + pc.mvv.y + pc.mvv.z);
     }
 
     RectCertificate certify(const PreparedRay &pr, const LocalModel &x) const {
@@ -514,8 +602,27 @@ private:
             VECSURF_COUNT(boxes);
             x = local_model(pc, X.mu, X.mv, X.hu, X.hv, nullptr);
             m = x.at;
-            if (!twice_differentiable(pc)) m = S.eval(X.mu, X.mv);  // F_u, F_v at the middle for the split, not the enclosures'
+            if (!pc.twice_differentiable) m = S.eval(X.mu, X.mv);  // F_u, F_v at the middle for the split, not the enclosures'
             c = certify(pr, x);
+            /* Where t alone cannot drop the part (it reaches back to the
+               origin, or past the nearest root found), the side of its
+               tangent plane may */
+            if (x.second && c.verdict != RectCertificate::NoRoot &&
+                (c.t_lo < pr.origin_zone || (h.valid() && c.t_hi >= h.t && c.t_lo < h.t)) &&
+                !RectCertificate::tangent_plane(ray.o, ray.d, x.at, X.hu + x.eu, X.hv + x.ev, x.slack, x.second,
+                                                c.t_lo, c.t_hi))
+                c.verdict = RectCertificate::NoRoot;
+            /* A part the ray passes by, where F keeps to one side of the
+               plane through the ray parallel to the tangent plane at the
+               middle (a ray passing a convex part near its silhouette) */
+            if (x.second && c.verdict == RectCertificate::Unknown) {
+                Vec3 n = cross(x.at.fu, x.at.fv);
+                n = n - ray.d * (dot(n, ray.d) * pr.inv_dd);
+                double t_lo = c.t_lo, t_hi = c.t_hi;
+                if (!RectCertificate::plane_bound(n, ray.o, ray.d, x.at, X.hu + x.eu, X.hv + x.ev, x.slack, x.second,
+                                                  t_lo, t_hi))
+                    c.verdict = RectCertificate::NoRoot;
+            }
         }
     }
 
@@ -654,6 +761,8 @@ private:
         chart.from_param(u, v, x, y);
 
         const double quadratic = 1e-5 * m_tree.scale;
+        SurfacePoint last;
+        double last_u = u, last_v = v;
         Vec3 p;                 // the last point evaluated (or its linearization)
         double ue = u, ve = v;  // where p was evaluated
         double g = 0.0, g_best = std::numeric_limits<double>::infinity(), worse = 0.0;
@@ -664,6 +773,9 @@ private:
             VECSURF_COUNT(evals);
             chart.to_param(x, y, u, v);
             SurfacePoint e = S.eval(u, v);
+            last = e;
+            last_u = u;
+            last_v = v;
             Vec3 fx, fy;
             chart.tangents(x, y, e.fu, e.fv, fx, fy);
             p = e.p;
@@ -735,6 +847,11 @@ private:
         }
         Outcome o;
         o.elsewhere = elsewhere;
+        o.last = last;
+        o.last_u = last_u;
+        o.last_v = last_v;
+        o.evaluated = std::isfinite(last.p.x + last.p.y + last.p.z + last.fu.x + last.fu.y + last.fu.z +
+                                    last.fv.x + last.fv.y + last.fv.z);
         // Not converged: accept the last evaluated point only if it lies on the
         // ray to float precision (a root found while the step stayed large)
         if (elsewhere || diverged) return o;

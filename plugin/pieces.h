@@ -159,19 +159,6 @@ public:
         double len = norm(nsum);
         pc.n0 = Vec3f(len > 0 ? nsum * (1.0 / len) : Vec3());
         Vec3 n0 = pc.n0;  // the stored (rounded) direction: the slab must hold for it
-        // The cone of normals around n0; a ray steeper than it crosses the
-        // piece at most once (the piece is a graph over the plane of n0)
-        double cos_min = 1.0;
-        pc.singular = false;
-        for (uint32_t i : samples) {
-            const float *nn = m_g.normal(i);
-            if (nn[0] == 0 && nn[1] == 0 && nn[2] == 0) {
-                pc.singular = true;
-                continue;
-            }
-            cos_min = std::min(cos_min, nn[0] * n0.x + nn[1] * n0.y + nn[2] * n0.z);
-        }
-
         /* Enclosures over the piece's whole rectangle X (interval.h): of F by
            the mean-value form F(c) + F_u(X) (u - cu) + F_v(X) (v - cv) met
            with F(X) itself, so that the box and the slab hold every point of
@@ -180,18 +167,25 @@ public:
         RectBounds rb = S.bound(pc.u0, pc.u1, pc.v0, pc.v1);
         Interval du(-0.5 * (pc.u1 - pc.u0), 0.5 * (pc.u1 - pc.u0)),
                  dv(-0.5 * (pc.v1 - pc.v0), 0.5 * (pc.v1 - pc.v0));
-        Vec3 muu, muv, mvv;
-        S.second_bounds(pc.u0, pc.u1, pc.v0, pc.v1, muu, muv, mvv);
+        RectBounds2 second = S.second_bounds(pc.u0, pc.u1, pc.v0, pc.v1);
         // Across a seam where F_u or F_v jumps, Taylor's bound does not hold
         bool across_u = S.wrap_u && (pc.u0 < S.u_min || pc.u1 > S.u_max),
              across_v = S.wrap_v && (pc.v0 < S.v_min || pc.v1 > S.v_max);
         if ((across_u && !S.seam_smooth_u) || (across_v && !S.seam_smooth_v))
-            muu = muv = mvv = Vec3(Interval::entire().hi, Interval::entire().hi, Interval::entire().hi);
+            for (int a = 0; a < 3; ++a) second.uu[a] = second.uv[a] = second.vv[a] = Interval::entire();
+        Vec3 muu, muv, mvv;
         for (int a = 0; a < 3; ++a) {
-            (&pc.muu.x)[a] = round_up(muu[a]);
-            (&pc.muv.x)[a] = round_up(muv[a]);
-            (&pc.mvv.x)[a] = round_up(mvv[a]);
+            (&pc.uu_lo.x)[a] = round_down(second.uu[a].lo); (&pc.uu_hi.x)[a] = round_up(second.uu[a].hi);
+            (&pc.uv_lo.x)[a] = round_down(second.uv[a].lo); (&pc.uv_hi.x)[a] = round_up(second.uv[a].hi);
+            (&pc.vv_lo.x)[a] = round_down(second.vv[a].lo); (&pc.vv_hi.x)[a] = round_up(second.vv[a].hi);
+            muu[a] = second.uu[a].mag();
+            muv[a] = second.uv[a].mag();
+            mvv[a] = second.vv[a].mag();
         }
+        pc.twice_differentiable = std::isfinite(muu.x + muu.y + muu.z + muv.x + muv.y + muv.z + mvv.x + mvv.y + mvv.z);
+        for (int a = 0; a < 3 && pc.twice_differentiable; ++a)
+            for (const Vec3f *f = &pc.uu_lo; f <= &pc.vv_hi; ++f)
+                pc.twice_differentiable &= std::isfinite((*f)[a]);
         // F(c) as evaluated carries rounding errors of its own
         const double slack = 1e-12 * m_tree.scale;
         Box fbox;
@@ -225,13 +219,6 @@ public:
         pc.aabb = Boxf(fbox);
         pc.h0 = round_down(h.lo - slack);
         pc.h1 = round_up(h.hi + slack);
-        Interval nx = rb.fu[1] * rb.fv[2] - rb.fu[2] * rb.fv[1],
-                 ny = rb.fu[2] * rb.fv[0] - rb.fu[0] * rb.fv[2],
-                 nz = rb.fu[0] * rb.fv[1] - rb.fu[1] * rb.fv[0];
-        pc.may_vanish = nx.contains(0.0) && ny.contains(0.0) && nz.contains(0.0);
-        // Between samples the normal turns by at most about one grid step more
-        double widest = std::acos(std::max(-1.0, std::min(1.0, cos_min))) + m_o.normal_step();
-        pc.sin_spread = len > 0 && widest < 0.5 * 3.141592653589793 ? round_up(std::sin(widest)) : 1.f;
         return pc;
     }
 

@@ -49,6 +49,9 @@ struct LocalModel {
     /// rectangle by less than float resolution of the hit (where two patches
     /// share an edge each may see it a hair outside)
     double eu = 0.0, ev = 0.0;
+    /// Enclosures of F_uu, F_uv, F_vv over X, coordinate by coordinate (lo,
+    /// hi each: six in a row), or none
+    const Vec3f *second = nullptr;
 };
 
 struct RectCertificate {
@@ -67,6 +70,68 @@ struct RectCertificate {
     /// Relative error allowed for a dot product of doubles (far above 3 ulps).
     static constexpr double Round = 1e-13;
 
+    /**
+     * The side of a tangent plane that F keeps to over X. At a point p of X
+     * where F, F_u, F_v are known (e), with n = F_u x F_v there,
+     * n . (F - F(p)) over X is the linear term (zero but for rounding) plus
+     * half the quadratic form of n . F'' (Taylor, coordinate by coordinate),
+     * which has a sign where n . F'' is definite over X (a convex or concave
+     * part). A root has n . (F - o) = t n . d, so this bounds t over every
+     * root in X: a ray leaving a convex part from its outer side (a spawned
+     * ray, however grazing) misses it, and a ray entering it meets nothing
+     * nearer than the root at p. du, dv: the largest |u - p_u|, |v - p_v|
+     * over X. Narrows [t_lo, t_hi]; false if X can hold no root at all.
+     */
+    static bool tangent_plane(const Vec3 &o, const Vec3 &d, const SurfacePoint &e, double du, double dv,
+                              double slack, const Vec3f *second, double &t_lo, double &t_hi) {
+        return plane_bound(cross(e.fu, e.fv), o, d, e, du, dv, slack, second, t_lo, t_hi);
+    }
+
+    /// The same for the planes of any normal n (its sign is free): the bound
+    /// on n . (F - o) over X from the Taylor model at p bounds t.
+    static bool plane_bound(Vec3 n, const Vec3 &o, const Vec3 &d, const SurfacePoint &e, double du, double dv,
+                            double slack, const Vec3f *second, double &t_lo, double &t_hi) {
+        double nd = dot(n, d);
+        if (nd < 0.0) {
+            n = n * -1.0;
+            nd = -nd;
+        }
+        const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
+        const double s = an.x + an.y + an.z;
+        // n . F'' over X: middle and radius from the coordinates' enclosures
+        Interval q[3];
+        for (int k = 0; k < 3; ++k) {
+            const Vec3f &lo = second[2 * k], &hi = second[2 * k + 1];
+            double mid = 0.0, rad = 0.0, mag = 0.0;
+            for (int a = 0; a < 3; ++a) {
+                mid += n[a] * (0.5 * (lo[a] + hi[a]));
+                rad += an[a] * (0.5 * (hi[a] - lo[a]));
+                mag += an[a] * std::max(-lo[a], hi[a]);
+            }
+            const double err = Round * mag;
+            q[k] = Interval(mid - rad - err, mid + rad + err);
+        }
+        const double uu = du * du, vv = dv * dv, uv = du * dv, b = q[1].mag();
+        // max and min over X of (a du^2 + 2 b du dv + c dv^2) / 2, a, b, c in q
+        const bool below = q[0].hi <= 0.0 && q[2].hi <= 0.0 && q[0].hi * q[2].hi >= b * b * (1 + Round);
+        const bool above = q[0].lo >= 0.0 && q[2].lo >= 0.0 && q[0].lo * q[2].lo >= b * b * (1 + Round);
+        const double q_hi = below ? 0.0 : 0.5 * (std::max(q[0].hi, 0.0) * uu + 2.0 * b * uv + std::max(q[2].hi, 0.0) * vv);
+        const double q_lo = above ? 0.0 : -0.5 * (std::max(-q[0].lo, 0.0) * uu + 2.0 * b * uv + std::max(-q[2].lo, 0.0) * vv);
+        const Vec3 w = e.p - o;
+        const double g = dot(n, w);
+        const double lin = std::abs(dot(n, e.fu)) * du + std::abs(dot(n, e.fv)) * dv;
+        const double err = slack * s + Round * (std::abs(g) + s * (norm(w) + norm(e.fu) * du + norm(e.fv) * dv) +
+                                                std::abs(q_lo) + std::abs(q_hi));
+        double hi = g + lin + q_hi + err, lo = g - lin + q_lo - err;
+        hi += std::abs(hi) * Round;
+        lo -= std::abs(lo) * Round;
+        if (!(nd > 0.0)) return lo <= 0.0 && hi >= 0.0;
+        const double th = hi / nd, tl = lo / nd;
+        t_hi = std::min(t_hi, th + std::abs(th) * Round);
+        t_lo = std::max(t_lo, tl - std::abs(tl) * Round);
+        return t_lo <= t_hi;
+    }
+
     static RectCertificate certify(const Vec3 &o, const Vec3 &d, const Vec3 &e1, const Vec3 &e2,
                                    double inv_dd, const LocalModel &x) {
         RectCertificate c;
@@ -74,11 +139,12 @@ struct RectCertificate {
         const Vec3 w = x.at.p - o;
         const Vec3 *rows[3] = { &e1, &e2, &d };
         double gm[3], gerr[3], jm[2][2], jr[2][2], grem[2];
+        const double nw = norm(w) + 1e-300, nfu = norm(fu), nfv = norm(fv);
         for (int r = 0; r < 3; ++r) {
             const Vec3 &n = *rows[r];
             const double s = std::abs(n.x) + std::abs(n.y) + std::abs(n.z);
             const double g = dot(n, w), ju = dot(n, fu), jv = dot(n, fv);
-            const double err = x.slack * s + Round * (std::abs(g) + s * (norm(w) + 1e-300));
+            const double err = x.slack * s + Round * (std::abs(g) + s * nw);
             // |G_r - G_r(m)| over X: the linear part plus the remainder
             const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
             const double spread = (std::abs(ju) * (x.hu + x.eu) + std::abs(jv) * (x.hv + x.ev) + dot(an, x.rem)) * (1 + Round);
@@ -92,8 +158,8 @@ struct RectCertificate {
                 grem[r] = dot(an, x.rem) * (1 + Round);
                 jm[r][0] = ju;
                 jm[r][1] = jv;
-                jr[r][0] = dot(an, x.ru) * (1 + Round) + Round * s * norm(fu);
-                jr[r][1] = dot(an, x.rv) * (1 + Round) + Round * s * norm(fv);
+                jr[r][0] = dot(an, x.ru) * (1 + Round) + Round * s * nfu;
+                jr[r][1] = dot(an, x.rv) * (1 + Round) + Round * s * nfv;
             } else {
                 c.t_lo = (g - spread - err) * inv_dd;
                 c.t_hi = (g + spread + err) * inv_dd;
@@ -110,46 +176,61 @@ struct RectCertificate {
         const double id = 1.0 / det;
         c.Y[0][0] = jm[1][1] * id;  c.Y[0][1] = -jm[0][1] * id;
         c.Y[1][0] = -jm[1][0] * id; c.Y[1][1] = jm[0][0] * id;
-        double norm_a = 0.0;
+        /* Bounds of Y (J(X) - J(m)) and of Y applied to the remainder, with
+           q_i = Y_i0 e1 + Y_i1 e2 met with F's coordinates once: tighter than
+           |Y| times each row's bound where Y's entries cancel (oblique rays) */
         const double h[2] = { x.hu, x.hv }, he[2] = { x.hu + x.eu, x.hv + x.ev };
+        const double s1 = std::abs(e1.x) + std::abs(e1.y) + std::abs(e1.z),
+                     s2 = std::abs(e2.x) + std::abs(e2.y) + std::abs(e2.z);
+        double B[2][2], kk[2];
         for (int r = 0; r < 2; ++r) {
-            const double ay0 = std::abs(c.Y[r][0]), ay1 = std::abs(c.Y[r][1]);
-            // I - Y J(m) is zero up to rounding (the conditioning allowed for)
+            const double y0 = c.Y[r][0], y1 = c.Y[r][1], ay0 = std::abs(y0), ay1 = std::abs(y1);
+            const Vec3 q = e1 * y0 + e2 * y1;
+            const Vec3 aq(std::abs(q.x) + Round * (ay0 * std::abs(e1.x) + ay1 * std::abs(e2.x)),
+                          std::abs(q.y) + Round * (ay0 * std::abs(e1.y) + ay1 * std::abs(e2.y)),
+                          std::abs(q.z) + Round * (ay0 * std::abs(e1.z) + ay1 * std::abs(e2.z)));
+            // I - Y J(m) is zero up to rounding (the conditioning allowed for),
+            // and J(m) itself is rounded
             const double cond = Round * (ay0 * (std::abs(jm[0][0]) + std::abs(jm[0][1])) +
                                          ay1 * (std::abs(jm[1][0]) + std::abs(jm[1][1])));
-            double ar[2], row = 0.0;
-            for (int k = 0; k < 2; ++k) {
-                ar[k] = ay0 * jr[0][k] + ay1 * jr[1][k] + cond;
-                row += ar[k];
-            }
-            norm_a = std::max(norm_a, row);
-            c.kc[r] = -(c.Y[r][0] * gm[0] + c.Y[r][1] * gm[1]);
+            const double rounded = Round * (ay0 * s1 + ay1 * s2);
+            B[r][0] = (dot(aq, x.ru) + rounded * nfu) * (1 + Round) + cond;
+            B[r][1] = (dot(aq, x.rv) + rounded * nfv) * (1 + Round) + cond;
+            c.kc[r] = -(y0 * gm[0] + y1 * gm[1]);
+            const double gerr_y = ay0 * gerr[0] + ay1 * gerr[1];
             /* The Newton step from m on the linear model, off by at most
                Y applied to the remainder: no root of G in X unless that box
                meets X (Taylor's form: half the mean-value form's width) */
-            const double taylor = (ay0 * (gerr[0] + grem[0]) + ay1 * (gerr[1] + grem[1]) +
-                                   Round * std::abs(c.kc[r])) * (1 + Round) + cond * h[r];
+            const double taylor = (gerr_y + dot(aq, x.rem) + Round * std::abs(c.kc[r])) * (1 + Round) + cond * h[r];
             if (std::abs(c.kc[r]) - taylor > he[r] && std::isfinite(taylor)) {
                 c.verdict = NoRoot;
                 return c;
             }
-            // Every root in X lies within both boxes: keep the narrower
-            c.kr[r] = std::min(c.kr[r], taylor);
-            c.kr[r] = ((ay0 * gerr[0] + ay1 * gerr[1]) + ar[0] * x.hu + ar[1] * x.hv +
-                       Round * std::abs(c.kc[r])) * (1 + Round);
-            if (std::abs(c.kc[r]) - c.kr[r] > he[r] && std::isfinite(c.kr[r])) {
+            const double krawczyk = (gerr_y + B[r][0] * x.hu + B[r][1] * x.hv + Round * std::abs(c.kc[r])) * (1 + Round);
+            if (std::abs(c.kc[r]) - krawczyk > he[r] && std::isfinite(krawczyk)) {
                 c.verdict = NoRoot;  // K misses X
                 return c;
             }
+            // Every root in X lies within both boxes: keep the narrower
+            c.kr[r] = std::min(krawczyk, taylor);
+            kk[r] = krawczyk;
         }
+        /* |I - Y J| <= B entry by entry over X: every matrix of J is regular
+           when B's spectral radius is below 1 (for 2 x 2: 1 - b00, 1 - b11
+           and their product less b01 b10 all positive) */
+        const double m00 = 1.0 - B[0][0], m11 = 1.0 - B[1][1];
+        const bool contracts = m00 > 1e-9 && m11 > 1e-9 && m00 * m11 * (1 - 1e-12) > B[0][1] * B[1][0] * (1 + 1e-12);
         /* Every matrix of the interval matrix J is regular when its
            determinant's enclosure excludes 0 (for 2 x 2 exactly the set's
            range: each entry appears once); then G is one-to-one on X */
-        const Interval j00(jm[0][0] - jr[0][0], jm[0][0] + jr[0][0]), j01(jm[0][1] - jr[0][1], jm[0][1] + jr[0][1]),
-                       j10(jm[1][0] - jr[1][0], jm[1][0] + jr[1][0]), j11(jm[1][1] - jr[1][1], jm[1][1] + jr[1][1]);
-        const Interval dj = j00 * j11 - j01 * j10;
-        if (!(norm_a < 1.0) && dj.contains(0.0)) return c;
-        const bool inside = std::abs(c.kc[0]) + c.kr[0] < x.hu && std::abs(c.kc[1]) + c.kr[1] < x.hv;
+        if (!contracts) {
+            const Interval j00(jm[0][0] - jr[0][0], jm[0][0] + jr[0][0]), j01(jm[0][1] - jr[0][1], jm[0][1] + jr[0][1]),
+                           j10(jm[1][0] - jr[1][0], jm[1][0] + jr[1][0]), j11(jm[1][1] - jr[1][1], jm[1][1] + jr[1][1]);
+            const Interval dj = j00 * j11 - j01 * j10;
+            if (dj.contains(0.0)) return c;
+        }
+        // K itself (not the Taylor box, which bounds roots, not K's image) inside X: Brouwer
+        const bool inside = std::abs(c.kc[0]) + kk[0] < x.hu && std::abs(c.kc[1]) + kk[1] < x.hv;
         c.verdict = inside ? Unique : AtMostOne;
         return c;
     }

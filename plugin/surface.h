@@ -54,6 +54,7 @@ struct Vec3f {
     Vec3f() = default;
     explicit Vec3f(const Vec3 &v) : x((float) v.x), y((float) v.y), z((float) v.z) { }
     operator Vec3() const { return { x, y, z }; }
+    float operator[](int i) const { return (&x)[i]; }
 };
 template <typename T> VECSURF_INLINE T dot(const Vec3T<T> &a, const Vec3f &b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 inline float round_down(double x) {
@@ -247,30 +248,31 @@ struct Surface {
         return r;
     }
 
-    /// Bounds of |F_uu|, |F_uv|, |F_vv|, coordinate by coordinate, over
-    /// [u0, u1] x [v0, v1]; +inf where F is not twice differentiable (abs,
-    /// min, max) or they cannot be bounded.
-    void second_bounds(double u0, double u1, double v0, double v1, Vec3 &muu, Vec3 &muv, Vec3 &mvv) const {
-        const double inf = std::numeric_limits<double>::infinity();
-        muu = muv = mvv = Vec3();
-        if (!is_patch && !program.smooth()) { muu = muv = mvv = Vec3(inf, inf, inf); return; }
+    /// Enclosures of F_uu, F_uv, F_vv, coordinate by coordinate, over
+    /// [u0, u1] x [v0, v1]; the whole line where F is not twice
+    /// differentiable (abs, min, max) or they cannot be bounded.
+    RectBounds2 second_bounds(double u0, double u1, double v0, double v1) const {
+        RectBounds2 r;
+        for (int a = 0; a < 3; ++a) r.uu[a] = r.uv[a] = r.vv[a] = Interval::entire();
+        if (!is_patch && !program.smooth()) return r;
         Interval us[2], vs[2];
         int nu = wrapped_parts(u0, u1, wrap_u, u_min, u_max, us),
             nv = wrapped_parts(v0, v1, wrap_v, v_min, v_max, vs);
+        auto hull = [](Interval &h, const Interval &x, bool first) {
+            if (!x.finite()) h = Interval::entire();
+            else if (first) h = x;
+            else if (h.finite()) h = { std::min(h.lo, x.lo), std::max(h.hi, x.hi) };
+        };
         for (int i = 0; i < nu; ++i)
             for (int j = 0; j < nv; ++j) {
                 RectBounds2 b = is_patch ? bound2_patch(us[i], vs[j]) : bound2_program(us[i], vs[j]);
                 for (int a = 0; a < 3; ++a) {
-                    muu[a] = std::max(muu[a], b.uu[a].mag());
-                    muv[a] = std::max(muv[a], b.uv[a].mag());
-                    mvv[a] = std::max(mvv[a], b.vv[a].mag());
+                    hull(r.uu[a], b.uu[a], i + j == 0);
+                    hull(r.uv[a], b.uv[a], i + j == 0);
+                    hull(r.vv[a], b.vv[a], i + j == 0);
                 }
             }
-        for (int a = 0; a < 3; ++a) {
-            if (!std::isfinite(muu[a])) muu[a] = inf;
-            if (!std::isfinite(muv[a])) muv[a] = inf;
-            if (!std::isfinite(mvv[a])) mvv[a] = inf;
-        }
+        return r;
     }
 
     RectBounds2 to_world2(const Interval uu[3], const Interval uv[3], const Interval vv[3]) const {

@@ -1,0 +1,191 @@
+/*
+    replay.cpp -- the shape's callback alone, on the rays of the bench's scene.
+
+    Traces the rays a path tracer of depth 3 casts in `python -m vecsurf
+    bench`'s scene (camera at (0, -4.5, 2.2), fov 35, a point light at
+    (2, -3, 4), a floor at z = -1.05 of half-width 5; cosine-weighted bounces,
+    spawned 8.94e-5 (1 + max |p|) off the surface as Mitsuba spawns them) once,
+    then replays them through the tree walk and the per-domain iteration,
+    kind by kind: camera rays, bounces and shadow rays from the shape and from
+    the floor. No Mitsuba, no Embree: what the callback costs, per ray.
+
+        cmake -S . -B build -DVECSURF_REPLAY=ON && ninja -C build vecsurf_replay
+        build/vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt]
+
+    Built with -DVECSURF_COUNTERS (CMake: VECSURF_REPLAY_COUNTERS=ON) it also
+    prints, per ray of each kind, what the iteration did (docs/performance.md).
+    Timings on a shared machine wander; instructions do not:
+        valgrind --tool=callgrind --toggle-collect='*replay_kind*' build/vecsurf_replay torus 1
+*/
+
+#include "tree_builder.h"
+#include "tree_traversal.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <random>
+#include <string>
+#include <tuple>
+
+using namespace vecsurf;
+
+namespace {
+
+Surface expression(const char *x, const char *y, const char *z, double u1, double v1) {
+    std::map<std::string, double> constants = { { "pi", M_PI }, { "e", M_E } };
+    Parser p(constants, {});
+    p.program().out[0] = p.parse(x);
+    p.program().out[1] = p.parse(y);
+    p.program().out[2] = p.parse(z);
+    Surface s;
+    s.program = p.program();
+    Parser::pair_sincos(s.program);
+    s.program.mark_dependencies();
+    s.u_min = 0;
+    s.u_max = u1;
+    s.v_min = 0;
+    s.v_max = v1;
+    s.detect_edges();
+    return s;
+}
+
+struct Ray {
+    int kind;
+    bool any_hit;
+    RayD ray;
+};
+
+const char *kinds[] = { "camera", "bounce from shape", "bounce from floor", "shadow from shape",
+                        "shadow from floor" };
+
+Vec3 unit(const Vec3 &v) { return v * (1.0 / norm(v)); }
+
+/// The bench's rays, traced once with the shape itself and the floor.
+std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const TreeTraversal &tr, int paths) {
+    std::vector<Ray> rays;
+    std::mt19937 rng(7);
+    std::uniform_real_distribution<double> U(0, 1);
+    const Vec3 cam(0, -4.5, 2.2), light(2, -3, 4);
+    const Vec3 fwd = unit(Vec3(0, 0, 0) - cam), right = unit(cross(fwd, Vec3(0, 0, 1))), up = cross(right, fwd);
+    const double tf = std::tan(0.5 * 35 * M_PI / 180);
+    auto spawn = [](const Vec3 &p, const Vec3 &n, const Vec3 &d) {
+        double off = (1 + std::max({ std::abs(p.x), std::abs(p.y), std::abs(p.z) })) * 8.94e-5;
+        return p + n * (dot(n, d) > 0 ? off : -off);
+    };
+    for (int i = 0; i < paths; ++i) {
+        Vec3 d = unit(fwd + right * ((2 * U(rng) - 1) * tf) + up * ((2 * U(rng) - 1) * tf)), o = cam;
+        int from = 0;  // 0: the camera, 1: the shape, 2: the floor
+        for (int depth = 0; depth < 3; ++depth) {
+            rays.push_back({ depth == 0 ? 0 : (from == 1 ? 1 : 2), false, { o, d, 1e30 } });
+            Hit h = tr.intersect(rays.back().ray, false);
+            double t_floor = d.z < 0 ? (-1.05 - o.z) / d.z : 1e30;
+            if (t_floor < 0 || std::abs(o.x + t_floor * d.x) > 5 || std::abs(o.y + t_floor * d.y) > 5) t_floor = 1e30;
+            Vec3 p, n;
+            if (h.valid() && h.t < t_floor) {
+                p = o + d * h.t;
+                SurfacePoint e = S[T.domains[h.domain].surface].eval(h.u, h.v);
+                n = cross(e.fu, e.fv);
+                if (!(norm(n) > 0)) break;
+                n = unit(n);
+                if (dot(n, d) > 0) n = n * -1.0;
+                from = 1;
+            } else if (t_floor < 1e30) {
+                p = o + d * t_floor;
+                n = Vec3(0, 0, 1);
+                from = 2;
+            } else {
+                break;
+            }
+            Vec3 l = unit(light - p);
+            if (dot(l, n) > 0) {
+                Vec3 so = spawn(p, n, l);
+                rays.push_back({ from == 1 ? 3 : 4, true, { so, l, norm(light - so) * (1 - 1e-4) } });
+            }
+            Vec3 t1 = unit(std::abs(n.x) > 0.5 ? cross(n, Vec3(0, 1, 0)) : cross(n, Vec3(1, 0, 0))), t2 = cross(n, t1);
+            double r1 = U(rng), r2 = U(rng), rr = std::sqrt(r1), ph = 2 * M_PI * r2;
+            d = t1 * (rr * std::cos(ph)) + t2 * (rr * std::sin(ph)) + n * std::sqrt(std::max(0.0, 1 - r1));
+            o = spawn(p, n, d);
+        }
+    }
+    return rays;
+}
+
+/// One replay of the rays of one kind: how many, how many hit. Not inlined,
+/// so that a profiler can count it alone (`valgrind --tool=callgrind
+/// --toggle-collect='*replay_kind*'`).
+__attribute__((noinline)) std::pair<size_t, size_t> replay_kind(const TreeTraversal &tr, const std::vector<Ray> &rays,
+                                                               int kind) {
+    size_t n = 0, hits = 0;
+    for (const Ray &q : rays)
+        if (q.kind == kind) {
+            hits += tr.intersect(q.ray, q.any_hit).valid();
+            ++n;
+        }
+    return { n, hits };
+}
+
+} // namespace
+
+int main(int argc, char **argv) {
+    const std::string which = argc > 1 ? argv[1] : "torus";
+    const int repeats = argc > 2 ? std::max(1, atoi(argv[2])) : 5;
+    std::vector<Surface> S;
+    if (which == "torus")
+        S.push_back(expression("(1 + 0.35*cos(v))*cos(u)", "(1 + 0.35*cos(v))*sin(u)", "0.35*sin(v)", 2 * M_PI, 2 * M_PI));
+    else if (which == "sphere")
+        S.push_back(expression("sin(u)*cos(v)", "sin(u)*sin(v)", "cos(u)", M_PI, 2 * M_PI));
+    else if (which == "teapot") {
+        // as the bench places it: scaled by 0.4, lowered by 0.6
+        for (auto &p : read_bpt_file(argc > 3 ? argv[3] : "python/vecsurf/data/teapot.bpt")) {
+            Surface q;
+            q.is_patch = true;
+            q.patch = p;
+            for (size_t i = 0; i < q.patch.control.size(); ++i)
+                q.patch.control[i] = q.patch.control[i] * 0.4 - (i % 3 == 2 ? 0.6 : 0.0);
+            q.detect_edges();
+            S.push_back(q);
+        }
+    } else {
+        fprintf(stderr, "usage: vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt]\n");
+        return 2;
+    }
+    Vec3 lo, hi;
+    figure_bounds(S, lo, hi);
+    TreeParameters P;
+    P.min_distance = norm(hi - lo);
+    P.default_sample_budget = 1ull << 21;
+    Tree T = TreeBuilder(S, P).build();
+    DomainIteration it(S, T);
+    TreeTraversal tr(T, it);
+    const std::vector<Ray> rays = trace_rays(S, T, tr, 60000);
+    printf("%s: %zu rays, tree %lu bytes; median of %d replays, ns per ray\n", which.c_str(), rays.size(),
+           (unsigned long) T.memory_bytes(), repeats);
+    double total = 0;
+    for (int k = 0; k < 5; ++k) {
+        std::vector<double> times;
+        size_t n = 0, hits = 0;
+        for (int r = 0; r < repeats; ++r) {
+#if defined(VECSURF_COUNTERS)
+            counters = Counters();
+#endif
+            auto t0 = std::chrono::steady_clock::now();
+            std::tie(n, hits) = replay_kind(tr, rays, k);
+            times.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+        }
+        std::sort(times.begin(), times.end());
+        double med = times[times.size() / 2];
+        total += med;
+        printf("%-18s %7zu rays %7zu hits %8.1f\n", kinds[k], n, hits, med / std::max<size_t>(n, 1) * 1e9);
+#if defined(VECSURF_COUNTERS)
+        const Counters &c = counters;
+        double N = std::max<size_t>(n, 1);
+        printf("    per ray: pieces %.3f, Newton runs %.3f, evaluations %.3f (%.3f of them in %.3f searches); "
+               "proved by a tangent plane %.3f; whole rectangle: no root %.3f, at most one %.3f, unknown %.3f\n",
+               c.pieces / N, c.newton / N, (c.evals + c.boxes) / N, c.boxes / N, c.searches / N,
+               (c.plane_settled + c.plane_nearest) / N, c.excluded / N, (c.whole_unique + c.whole_at_most_one) / N,
+               c.whole_unknown / N);
+#endif
+    }
+    printf("all rays %.1f ms\n", total * 1e3);
+}
