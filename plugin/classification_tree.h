@@ -105,6 +105,9 @@ struct Piece {
     /// line where F is not twice differentiable there (abs, min, max)
     Vec3f uu_lo, uu_hi, uv_lo, uv_hi, vv_lo, vv_hi;
     bool twice_differentiable;  ///< those enclosures are finite
+    /// n0 . F'' is definite over the rectangle (a convex or concave piece):
+    /// the iteration's tangent-plane proof is worth trying (a saddle fails it)
+    bool one_sided;
 };
 
 /// Child c (bit a set: upper half along axis a) of a box split through its centre.

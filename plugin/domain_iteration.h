@@ -232,7 +232,7 @@ public:
         box_t.lo -= pr.separation;
         box_t.hi += pr.separation;
         Model model(pr, pc);
-        if (pa <= pr.origin_zone && pc.twice_differentiable) {
+        if (pa <= pr.origin_zone && pc.one_sided) {
             /* A ray that starts at the piece (spawned from it): the tangent
                plane where the model puts the origin, one evaluation, shows
                whether the piece falls away from the ray there (convex) */
@@ -389,7 +389,7 @@ private:
      */
     bool nearest_by_tangent_plane(const PreparedRay &pr, const Piece &pc, const Outcome &st, Hit &h,
                                   const Range &box_t) const {
-        if (!pc.twice_differentiable || !st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
+        if (!pc.one_sided || !st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
         const Surface &S = m_s[pc.surface];
         const RayD &ray = pr.ray;
         const double res = 1e-7 * m_tree.scale, slack = 1e-12 * m_tree.scale;
@@ -442,7 +442,7 @@ private:
         if (pc.twice_differentiable) {
             x.at = at ? *at : S.eval(mu, mv);
             edge_tolerance(x, S);
-            x.second = &pc.uu_lo;
+            x.second = pc.one_sided ? &pc.uu_lo : nullptr;  // the tangent plane's proof: worth trying
             Vec3 muu, muv, mvv;
             for (int a = 0; a < 3; ++a) {
                 muu[a] = std::max(-pc.uu_lo[a], pc.uu_hi[a]);

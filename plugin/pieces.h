@@ -9,6 +9,7 @@
 #pragma once
 
 #include "extremum_octree.h"
+#include "root_certificate.h"
 
 namespace vecsurf {
 
@@ -186,6 +187,13 @@ public:
         for (int a = 0; a < 3 && pc.twice_differentiable; ++a)
             for (const Vec3f *f = &pc.uu_lo; f <= &pc.vv_hi; ++f)
                 pc.twice_differentiable &= std::isfinite((*f)[a]);
+        pc.one_sided = false;
+        if (pc.twice_differentiable) {
+            Interval q[3];
+            bool below, above;
+            RectCertificate::curvature(Vec3(pc.n0), &pc.uu_lo, q, below, above);
+            pc.one_sided = below || above;
+        }
         // F(c) as evaluated carries rounding errors of its own
         const double slack = 1e-12 * m_tree.scale;
         Box fbox;

@@ -87,6 +87,26 @@ struct RectCertificate {
         return plane_bound(cross(e.fu, e.fv), o, d, e, du, dv, slack, second, t_lo, t_hi);
     }
 
+    /// Enclosures of n . F_uu, n . F_uv, n . F_vv over X (from the
+    /// coordinates' enclosures), and whether every quadratic form they allow
+    /// is negative (below) or positive (above) semidefinite.
+    static void curvature(const Vec3 &n, const Vec3f *second, Interval q[3], bool &below, bool &above) {
+        for (int k = 0; k < 3; ++k) {
+            const Vec3f &lo = second[2 * k], &hi = second[2 * k + 1];
+            double mid = 0.0, rad = 0.0, mag = 0.0;
+            for (int a = 0; a < 3; ++a) {
+                mid += n[a] * (0.5 * (lo[a] + hi[a]));
+                rad += std::abs(n[a]) * (0.5 * (hi[a] - lo[a]));
+                mag += std::abs(n[a]) * std::max(-lo[a], hi[a]);
+            }
+            const double err = Round * mag;
+            q[k] = Interval(mid - rad - err, mid + rad + err);
+        }
+        const double b = q[1].mag();
+        below = q[0].hi <= 0.0 && q[2].hi <= 0.0 && q[0].hi * q[2].hi >= b * b * (1 + Round);
+        above = q[0].lo >= 0.0 && q[2].lo >= 0.0 && q[0].lo * q[2].lo >= b * b * (1 + Round);
+    }
+
     /// The same for the planes of any normal n (its sign is free): the bound
     /// on n . (F - o) over X from the Taylor model at p bounds t.
     static bool plane_bound(Vec3 n, const Vec3 &o, const Vec3 &d, const SurfacePoint &e, double du, double dv,
@@ -98,23 +118,11 @@ struct RectCertificate {
         }
         const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
         const double s = an.x + an.y + an.z;
-        // n . F'' over X: middle and radius from the coordinates' enclosures
         Interval q[3];
-        for (int k = 0; k < 3; ++k) {
-            const Vec3f &lo = second[2 * k], &hi = second[2 * k + 1];
-            double mid = 0.0, rad = 0.0, mag = 0.0;
-            for (int a = 0; a < 3; ++a) {
-                mid += n[a] * (0.5 * (lo[a] + hi[a]));
-                rad += an[a] * (0.5 * (hi[a] - lo[a]));
-                mag += an[a] * std::max(-lo[a], hi[a]);
-            }
-            const double err = Round * mag;
-            q[k] = Interval(mid - rad - err, mid + rad + err);
-        }
+        bool below, above;
+        curvature(n, second, q, below, above);
         const double uu = du * du, vv = dv * dv, uv = du * dv, b = q[1].mag();
         // max and min over X of (a du^2 + 2 b du dv + c dv^2) / 2, a, b, c in q
-        const bool below = q[0].hi <= 0.0 && q[2].hi <= 0.0 && q[0].hi * q[2].hi >= b * b * (1 + Round);
-        const bool above = q[0].lo >= 0.0 && q[2].lo >= 0.0 && q[0].lo * q[2].lo >= b * b * (1 + Round);
         const double q_hi = below ? 0.0 : 0.5 * (std::max(q[0].hi, 0.0) * uu + 2.0 * b * uv + std::max(q[2].hi, 0.0) * vv);
         const double q_lo = above ? 0.0 : -0.5 * (std::max(-q[0].lo, 0.0) * uu + 2.0 * b * uv + std::max(-q[2].lo, 0.0) * vv);
         const Vec3 w = e.p - o;
