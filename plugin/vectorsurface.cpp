@@ -336,10 +336,14 @@ public:
         m_encoding = std::make_unique<vecsurf::HitEncoding>(surfaces.size());
         m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
         m_surface_area = m_area_cells.total;
-        if (!(m_surface_area > 0) || !std::isfinite(m_surface_area))
-            Throw("vectorsurface: the surface has no area (F_u x F_v = 0 everywhere on its "
-                  "ranges: x, y and z describe a curve or a point, not a surface); check "
-                  "that x, y and z depend on both u and v");
+        // An area below 1e-20 of the box's squared size is none to single precision
+        // (the area table Mitsuba samples): a surface flattened to a curve
+        const double box_size = tree().scale;
+        if (!(m_surface_area > 1e-20 * box_size * box_size) || !std::isfinite(m_surface_area))
+            Throw("vectorsurface: the surface has no area (%g against a box of size %g: F_u x "
+                  "F_v = 0 everywhere on its ranges, or nearly, so that x, y and z describe a "
+                  "curve or a point, not a surface); check that x, y and z depend on both u and v",
+                  m_surface_area, box_size);
         m_interaction.upload(surfaces);
         m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
         m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);

@@ -36,3 +36,18 @@ def test_a_curve_is_refused_by_name():
                              '"y": "-sinh(cosh(u))", "z": "cos(acos(tan(u - u)))"})')
     assert "ALIVE" in out and "ERROR" in out
     assert "no area" in out and "curve" in out, out
+
+
+def test_a_surface_flattened_below_float_is_refused_by_name():
+    """Found by the fuzz: y = 0 and z about 1e-144 (a power 2 200 of 0.86): the
+    area is positive in double, 1e-143, and zero in the area table's floats."""
+    from conftest import load_in_subprocess
+
+    out = load_in_subprocess(
+        'mi.load_dict({"type": "vectorsurface", "x": "(e + (v / tan(tanh(v))))", '
+        '"y": "sinh(asin(sin(sin(0.0))))", '
+        '"z": "pow(atan2((-1.6 - atan2(v, u)), (abs(v) ^ 0)), exp((abs(u) ^ -v)))", '
+        '"u_min": -3.923957406272379, "u_max": -3.881603792036851, '
+        '"v_min": -1.6659589295485908, "v_max": -1.4645689601754726})')
+    assert "ALIVE" in out and "ERROR" in out
+    assert "no area" in out and "curve" in out, out
