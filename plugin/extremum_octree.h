@@ -137,9 +137,9 @@ public:
         return false;
     }
 
-    /// The normal criterion speeds the iteration up (a ray steeper than a
-    /// piece's cone crosses it once) and keeps its pieces small enough for
-    /// the seeds. In a domain below this many margins (L_min gamma, the
+    /// The normal criterion speeds the iteration up (a piece that turns
+    /// little is one its certificates settle at once) and keeps its pieces
+    /// small enough for the seeds. In a domain below this many margins (L_min gamma, the
     /// sampling's resolution) few rays arrive, and there it would multiply
     /// the tree (at the teapot's rim, handle and spout: 43 000 domains
     /// against 8 400); it always applies in the first levels, whatever the
