@@ -36,7 +36,7 @@ struct Counters {
              excluded = 0, searches = 0, boxes = 0, tiny = 0, overflow = 0, stackfull = 0,
              search_regular = 0, search_unknown_hit = 0,
              whole_unique = 0, whole_at_most_one = 0, whole_unknown = 0,
-             plane_settled = 0, plane_nearest = 0;  ///< certificates
+             plane_settled = 0, plane_nearest = 0, departed = 0;  ///< certificates
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -245,8 +245,41 @@ public:
         }
         Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, 2.0);
         if (nearest_by_tangent_plane(pr, pc, st, h, box_t)) return h;
+        if (pc.one_sided && st.evaluated && !in_rect(pc, st.last_u, st.last_v)) {
+            /* Newton left the rectangle (to a root elsewhere, or past it):
+               the planes at the rectangle's point nearest to where it went
+               may show the ray passing the piece (one evaluation) */
+            Outcome at;
+            at.last_u = clamp(st.last_u, pc.u0, pc.u1);
+            at.last_v = clamp(st.last_v, pc.v0, pc.v1);
+            VECSURF_COUNT(evals);
+            at.last = m_s[pc.surface].eval(at.last_u, at.last_v);
+            at.evaluated = true;
+            Hit none = h;  // a root Newton found elsewhere stays one
+            if (nearest_by_tangent_plane(pr, pc, at, none, box_t)) {
+                h.single = true;
+                h.settled = !h.valid();
+                return h;
+            }
+        }
 
         // The whole rectangle, from the enclosures the piece keeps: no formula evaluated
+        if (st.root && in_rect(pc, st.u, st.v) && pc.twice_differentiable && one_to_one(pr, pc)) {
+            /* The ray crosses the rectangle at most once, and Newton found
+               that crossing: the piece's root, whichever domain's box holds it */
+            VECSURF_COUNT(whole_at_most_one);
+            if (!st.hit && st.t >= 0.0 && st.t <= ray.maxt) h.set(st.t, st.u, st.v, m_s[pc.surface]);
+            h.single = true;
+            h.settled = !h.valid();
+            return h;
+        }
+        if (pa <= pr.origin_zone && pc.twice_differentiable && departed(pr, pc, st, box_t)) {
+            VECSURF_COUNT(departed);
+            h.single = true;
+            h.settled = !h.valid();
+            return h;
+        }
+
         const Box everywhere{ Vec3(-Inf, -Inf, -Inf), Vec3(Inf, Inf, Inf) };
         RectCertificate whole = certify_piece(pr, pc);
         if (whole.verdict == RectCertificate::NoRoot || whole.t_hi < pr.origin_zone || whole.t_lo > ray.maxt) {
@@ -395,11 +428,10 @@ private:
         const double res = 1e-7 * m_tree.scale, slack = 1e-12 * m_tree.scale;
         const double eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(st.last.fu) + 1e-300)),
                      ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(st.last.fv) + 1e-300));
-        const double du = std::max(st.last_u - pc.u0, pc.u1 - st.last_u) + eu,
-                     dv = std::max(st.last_v - pc.v0, pc.v1 - st.last_v) + ev;
+        const Span span{ st.last_u - pc.u0 + eu, pc.u1 - st.last_u + eu, st.last_v - pc.v0 + ev, pc.v1 - st.last_v + ev };
         // Every root of the rectangle lies in the piece's box
         double t_lo = box_t.lo, t_hi = box_t.hi;
-        bool possible = RectCertificate::tangent_plane(ray.o, ray.d, st.last, du, dv, slack, &pc.uu_lo, t_lo, t_hi);
+        bool possible = RectCertificate::tangent_plane(ray.o, ray.d, st.last, span, slack, &pc.uu_lo, t_lo, t_hi);
         if (possible && t_hi >= pr.origin_zone && !st.root) {
             /* A run that found no root ends about where the ray passes
                closest: the plane through the ray's direction there, which a
@@ -408,7 +440,7 @@ private:
             n = n - ray.d * (dot(n, ray.d) * pr.inv_dd);
             t_lo = box_t.lo;
             t_hi = box_t.hi;
-            possible = RectCertificate::plane_bound(n, ray.o, ray.d, st.last, du, dv, slack, &pc.uu_lo, t_lo, t_hi);
+            possible = RectCertificate::plane_bound(n, ray.o, ray.d, st.last, span, slack, &pc.uu_lo, t_lo, t_hi);
         }
         if (!possible || t_hi < pr.origin_zone || t_lo > std::min(ray.maxt, h.t)) {
             VECSURF_COUNT(plane_settled);
@@ -428,6 +460,27 @@ private:
         return false;
     }
 
+    /// A ray that starts at the piece (spawned from it, where Newton's last
+    /// point lies: a saddle too) has no other root in it: the piece is small
+    /// against its curvature along the ray (RectCertificate::departure).
+    bool departed(const PreparedRay &pr, const Piece &pc, const Outcome &st, const Range &box_t) const {
+        if (!st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
+        const Surface &S = m_s[pc.surface];
+        const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0), res = 1e-7 * m_tree.scale;
+        const double eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(st.last.fu) + 1e-300)),
+                     ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(st.last.fv) + 1e-300));
+        const double rho = std::max((std::max(st.last_u - pc.u0, pc.u1 - st.last_u) + eu) / hu,
+                                    (std::max(st.last_v - pc.v0, pc.v1 - st.last_v) + ev) / hv);
+        Vec3 rem;
+        for (int a = 0; a < 3; ++a)
+            rem[a] = 0.5 * (std::max(-pc.uu_lo[a], pc.uu_hi[a]) * hu * hu + 2.0 * std::max(-pc.uv_lo[a], pc.uv_hi[a]) * hu * hv +
+                            std::max(-pc.vv_lo[a], pc.vv_hi[a]) * hv * hv) * (1 + 1e-12);
+        const double t1 = std::min(box_t.hi, pr.ray.maxt);
+        if (!(t1 >= pr.origin_zone)) return true;  // nothing of the piece in range
+        return RectCertificate::departure(pr.ray.o, pr.ray.d, st.last, hu, hv, rho, rem, &pc.uu_lo,
+                                          1e-12 * m_tree.scale, pr.origin_zone, t1);
+    }
+
     /// What is known of F over X = [mu +- hu] x [mv +- hv] of piece pc
     /// (root_certificate.h): F, F_u, F_v at the middle (`at`, when the
     /// caller has it) with the piece's bounds of the second derivatives; on
@@ -443,15 +496,18 @@ private:
             x.at = at ? *at : S.eval(mu, mv);
             edge_tolerance(x, S);
             x.second = pc.one_sided ? &pc.uu_lo : nullptr;  // the tangent plane's proof: worth trying
-            Vec3 muu, muv, mvv;
+            const double uu = hu * hu, uv = 2.0 * hu * hv, vv = hv * hv;
             for (int a = 0; a < 3; ++a) {
-                muu[a] = std::max(-pc.uu_lo[a], pc.uu_hi[a]);
-                muv[a] = std::max(-pc.uv_lo[a], pc.uv_hi[a]);
-                mvv[a] = std::max(-pc.vv_lo[a], pc.vv_hi[a]);
+                const double muu = std::max(-pc.uu_lo[a], pc.uu_hi[a]), muv = std::max(-pc.uv_lo[a], pc.uv_hi[a]),
+                             mvv = std::max(-pc.vv_lo[a], pc.vv_hi[a]);
+                x.ru[a] = muu * hu + muv * hv;
+                x.rv[a] = muv * hu + mvv * hv;
+                // (F_uu du^2 + 2 F_uv du dv + F_vv dv^2) / 2 with du^2 in [0, hu^2]
+                const double lo = 0.5 * (std::min(pc.uu_lo[a], 0.0f) * uu - muv * uv + std::min(pc.vv_lo[a], 0.0f) * vv),
+                             hi = 0.5 * (std::max(pc.uu_hi[a], 0.0f) * uu + muv * uv + std::max(pc.vv_hi[a], 0.0f) * vv);
+                x.sag[a] = 0.5 * (lo + hi);
+                x.rem[a] = 0.5 * (hi - lo) + 1e-12 * (std::abs(lo) + std::abs(hi));
             }
-            x.ru = muu * hu + muv * hv;
-            x.rv = muv * hu + mvv * hv;
-            x.rem = (muu * (hu * hu) + muv * (2.0 * hu * hv) + mvv * (hv * hv)) * 0.5;
             return x;
         }
         RectBounds rb = S.bound(mu - hu, mu + hu, mv - hv, mv + hv);
@@ -487,6 +543,18 @@ private:
     RectCertificate certify_piece(const PreparedRay &pr, const Piece &pc) const {
         SurfacePoint at{ pc.pc, pc.fu, pc.fv };
         return certify(pr, local_model(pc, pc.cu, pc.cv, 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), &at));
+    }
+
+    /// The piece's whole rectangle holds at most one root of the ray.
+    bool one_to_one(const PreparedRay &pr, const Piece &pc) const {
+        const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
+        Vec3 ru, rv;
+        for (int a = 0; a < 3; ++a) {
+            const double muv = std::max(-pc.uv_lo[a], pc.uv_hi[a]);
+            ru[a] = std::max(-pc.uu_lo[a], pc.uu_hi[a]) * hu + muv * hv;
+            rv[a] = muv * hu + std::max(-pc.vv_lo[a], pc.vv_hi[a]) * hv;
+        }
+        return RectCertificate::one_to_one(pr.e1, pr.e2, pc.fu, pc.fv, ru, rv);
     }
 
     /// A part of a piece's rectangle: m +- (hu, hv), and a lower bound of t over it.
@@ -609,7 +677,7 @@ private:
                tangent plane may */
             if (x.second && c.verdict != RectCertificate::NoRoot &&
                 (c.t_lo < pr.origin_zone || (h.valid() && c.t_hi >= h.t && c.t_lo < h.t)) &&
-                !RectCertificate::tangent_plane(ray.o, ray.d, x.at, X.hu + x.eu, X.hv + x.ev, x.slack, x.second,
+                !RectCertificate::tangent_plane(ray.o, ray.d, x.at, Span::around(X.hu + x.eu, X.hv + x.ev), x.slack, x.second,
                                                 c.t_lo, c.t_hi))
                 c.verdict = RectCertificate::NoRoot;
             /* A part the ray passes by, where F keeps to one side of the
@@ -619,7 +687,7 @@ private:
                 Vec3 n = cross(x.at.fu, x.at.fv);
                 n = n - ray.d * (dot(n, ray.d) * pr.inv_dd);
                 double t_lo = c.t_lo, t_hi = c.t_hi;
-                if (!RectCertificate::plane_bound(n, ray.o, ray.d, x.at, X.hu + x.eu, X.hv + x.ev, x.slack, x.second,
+                if (!RectCertificate::plane_bound(n, ray.o, ray.d, x.at, Span::around(X.hu + x.eu, X.hv + x.ev), x.slack, x.second,
                                                   t_lo, t_hi))
                     c.verdict = RectCertificate::NoRoot;
             }
@@ -643,11 +711,12 @@ private:
             const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
             const double s = an.x + an.y + an.z;
             const double ju = dot(n, m.fu), jv = dot(n, m.fv);
-            const double g = dot(n, w) + ju * du + jv * dv;
+            const double g = dot(n, w) + ju * du + jv * dv + dot(n, x.sag);
             const double spread = (std::abs(ju) * (Y.hu + x.eu) + std::abs(jv) * (Y.hv + x.ev) + dot(an, x.rem)) *
                                       (1 + RectCertificate::Round) +
                                   x.slack * s +
-                                  RectCertificate::Round * (std::abs(g) + s * (norm(w) + std::abs(ju * du) + std::abs(jv * dv)));
+                                  RectCertificate::Round * (std::abs(g) + s * (norm(w) + std::abs(ju * du) + std::abs(jv * dv)) +
+                                                            dot(an, RectCertificate::abs3(x.sag)));
             if (r < 2) {
                 if (std::abs(g) > spread) return true;
             } else {

@@ -200,16 +200,22 @@ public:
         Interval h(dot(n0, c.p));
         Interval hn_u(0.0), hn_v(0.0);
         /* ... and by Taylor's form F(c) + F_u(c) (u - cu) + F_v(c) (v - cv)
-           + R, |R| <= (M_uu hu^2 + 2 M_uv hu hv + M_vv hv^2) / 2, where the
-           second derivatives are bounded: half the mean-value form's spread */
+           + R, R = (F_uu du^2 + 2 F_uv du dv + F_vv dv^2) / 2 with the second
+           derivatives' signed enclosures: du^2 >= 0, so where F_uu keeps a
+           sign the sag lies on one side (half the symmetric bound's spread) */
         const double ru = du.hi, rv = dv.hi;  // the rectangle's half sides
-        Vec3 rem = (muu * (ru * ru) + muv * (2.0 * ru * rv) + mvv * (rv * rv)) * (0.5 * (1 + 1e-12));
+        const Interval sq_u(0.0, ru * ru), sq_v(0.0, rv * rv), cr(-ru * rv, ru * rv);
+        auto remainder = [&](const Interval &uu, const Interval &uv, const Interval &vv) {
+            Interval r = (uu * sq_u + uv * cr * 2.0 + vv * sq_v) * 0.5;
+            return Interval(r.lo - 1e-12 * std::abs(r.lo), r.hi + 1e-12 * std::abs(r.hi));
+        };
         for (int a = 0; a < 3; ++a) {
             Interval mv = Interval(c.p[a]) + rb.fu[a] * du + rb.fv[a] * dv;
             Interval f = meet(mv, rb.p[a]);
-            if (std::isfinite(rem[a])) {
-                double spread = (std::abs(c.fu[a]) * ru + std::abs(c.fv[a]) * rv) * (1 + 1e-12) + rem[a];
-                f = meet(f, Interval(c.p[a] - spread, c.p[a] + spread));
+            Interval rem = remainder(second.uu[a], second.uv[a], second.vv[a]);
+            if (rem.finite()) {
+                double lin = (std::abs(c.fu[a]) * ru + std::abs(c.fv[a]) * rv) * (1 + 1e-12);
+                f = meet(f, Interval(c.p[a] - lin + rem.lo, c.p[a] + lin + rem.hi));
             }
             fbox.lo[a] = f.lo - slack;
             fbox.hi[a] = f.hi + slack;
@@ -219,10 +225,14 @@ public:
         Interval hp(0.0);
         for (int a = 0; a < 3; ++a) hp += rb.p[a] * n0[a];
         h = meet(h + hn_u * du + hn_v * dv, hp);
-        if (std::isfinite(rem.x + rem.y + rem.z)) {
-            double hc = dot(n0, c.p), spread = (std::abs(dot(n0, c.fu)) * ru + std::abs(dot(n0, c.fv)) * rv) * (1 + 1e-12) +
-                                               std::abs(n0.x) * rem.x + std::abs(n0.y) * rem.y + std::abs(n0.z) * rem.z;
-            h = meet(h, Interval(hc - spread - 1e-12 * std::abs(hc), hc + spread + 1e-12 * std::abs(hc)));
+        if (pc.twice_differentiable) {
+            Interval q[3];
+            bool below, above;
+            RectCertificate::curvature(n0, &pc.uu_lo, q, below, above);
+            Interval rem = remainder(q[0], q[1], q[2]);
+            double hc = dot(n0, c.p), lin = (std::abs(dot(n0, c.fu)) * ru + std::abs(dot(n0, c.fv)) * rv) * (1 + 1e-12);
+            if (rem.finite())
+                h = meet(h, Interval(hc - lin + rem.lo - 1e-12 * std::abs(hc), hc + lin + rem.hi + 1e-12 * std::abs(hc)));
         }
         pc.aabb = Boxf(fbox);
         pc.h0 = round_down(h.lo - slack);

@@ -8,13 +8,13 @@
         G(u, v) = (e1 . (F - o), e2 . (F - o)).
     X has middle m and half sizes (hu, hv). What is known of F on X is a
     local model: F, F_u, F_v at m (fu, fv) and radii ru, rv that bound how
-    far each coordinate of F_u, F_v strays from fu, fv over X, and rem that
-    bounds how far F strays from its linearization at m. Two sources give
-    them (domain_iteration.h): bounds of the second derivatives over the
-    piece (ru = M_uu hu + M_uv hv, rem = (M_uu hu^2 + 2 M_uv hu hv +
-    M_vv hv^2) / 2, coordinate by coordinate: Taylor's theorem), or interval enclosures of F_u, F_v
-    over X (the mean-value theorem), for surfaces that are not twice
-    differentiable everywhere (abs, min, max).
+    far each coordinate of F_u, F_v strays from fu, fv over X, and sag +- rem
+    that holds F less its linearization at m. Two sources give them
+    (domain_iteration.h): signed bounds of the second derivatives over the
+    piece (ru = M_uu hu + M_uv hv, and (F_uu du^2 + 2 F_uv du dv + F_vv dv^2)
+    / 2 with du^2 in [0, hu^2], coordinate by coordinate: Taylor's theorem),
+    or interval enclosures of F_u, F_v over X (the mean-value theorem), for
+    surfaces that are not twice differentiable everywhere (abs, min, max).
 
     The Jacobian J of G over X then lies in an interval matrix, and with Y
     the inverse of its middle the Krawczyk operator
@@ -43,7 +43,11 @@ namespace vecsurf {
 struct LocalModel {
     double mu, mv, hu, hv;
     SurfacePoint at;         ///< F, F_u, F_v at m (or the middles of their enclosures)
-    Vec3 ru, rv, rem;        ///< the radii above, coordinate by coordinate
+    Vec3 ru, rv;             ///< the radii above, coordinate by coordinate
+    /// F less its linearization at m lies in sag +- rem over X (coordinate
+    /// by coordinate): where a second derivative keeps a sign, the sag of
+    /// the part is on one side, and the radius is half the symmetric bound's
+    Vec3 sag, rem;
     double slack;            ///< the error of `at`'s F
     /// How far beyond X (in u, v) a root still counts as X's: a root off the
     /// rectangle by less than float resolution of the hit (where two patches
@@ -52,6 +56,13 @@ struct LocalModel {
     /// Enclosures of F_uu, F_uv, F_vv over X, coordinate by coordinate (lo,
     /// hi each: six in a row), or none
     const Vec3f *second = nullptr;
+};
+
+/// Where X lies about a point p: u - p_u in [-u_lo, u_hi], v - p_v in
+/// [-v_lo, v_hi] (all >= 0; a point on X's border has one of them 0).
+struct Span {
+    double u_lo, u_hi, v_lo, v_hi;
+    static Span around(double hu, double hv) { return { hu, hu, hv, hv }; }
 };
 
 struct RectCertificate {
@@ -70,6 +81,8 @@ struct RectCertificate {
     /// Relative error allowed for a dot product of doubles (far above 3 ulps).
     static constexpr double Round = 1e-13;
 
+    static Vec3 abs3(const Vec3 &a) { return Vec3(std::abs(a.x), std::abs(a.y), std::abs(a.z)); }
+
     /**
      * The side of a tangent plane that F keeps to over X. At a point p of X
      * where F, F_u, F_v are known (e), with n = F_u x F_v there,
@@ -79,12 +92,12 @@ struct RectCertificate {
      * part). A root has n . (F - o) = t n . d, so this bounds t over every
      * root in X: a ray leaving a convex part from its outer side (a spawned
      * ray, however grazing) misses it, and a ray entering it meets nothing
-     * nearer than the root at p. du, dv: the largest |u - p_u|, |v - p_v|
-     * over X. Narrows [t_lo, t_hi]; false if X can hold no root at all.
+     * nearer than the root at p. Narrows [t_lo, t_hi]; false if X can hold
+     * no root at all.
      */
-    static bool tangent_plane(const Vec3 &o, const Vec3 &d, const SurfacePoint &e, double du, double dv,
-                              double slack, const Vec3f *second, double &t_lo, double &t_hi) {
-        return plane_bound(cross(e.fu, e.fv), o, d, e, du, dv, slack, second, t_lo, t_hi);
+    static bool tangent_plane(const Vec3 &o, const Vec3 &d, const SurfacePoint &e, const Span &x, double slack,
+                              const Vec3f *second, double &t_lo, double &t_hi) {
+        return plane_bound(cross(e.fu, e.fv), o, d, e, x, slack, second, t_lo, t_hi);
     }
 
     /// Enclosures of n . F_uu, n . F_uv, n . F_vv over X (from the
@@ -109,7 +122,7 @@ struct RectCertificate {
 
     /// The same for the planes of any normal n (its sign is free): the bound
     /// on n . (F - o) over X from the Taylor model at p bounds t.
-    static bool plane_bound(Vec3 n, const Vec3 &o, const Vec3 &d, const SurfacePoint &e, double du, double dv,
+    static bool plane_bound(Vec3 n, const Vec3 &o, const Vec3 &d, const SurfacePoint &e, const Span &x,
                             double slack, const Vec3f *second, double &t_lo, double &t_hi) {
         double nd = dot(n, d);
         if (nd < 0.0) {
@@ -121,16 +134,24 @@ struct RectCertificate {
         Interval q[3];
         bool below, above;
         curvature(n, second, q, below, above);
-        const double uu = du * du, vv = dv * dv, uv = du * dv, b = q[1].mag();
+        const double du = std::max(x.u_lo, x.u_hi), dv = std::max(x.v_lo, x.v_hi);
+        const double uu = du * du, vv = dv * dv;
+        // (u - p_u) (v - p_v) over X, times the bounds of n . F_uv
+        const double p_hi = std::max(x.u_lo * x.v_lo, x.u_hi * x.v_hi), p_lo = -std::max(x.u_lo * x.v_hi, x.u_hi * x.v_lo);
+        const double b_hi = std::max(std::max(q[1].lo * p_lo, q[1].lo * p_hi), std::max(q[1].hi * p_lo, q[1].hi * p_hi)),
+                     b_lo = std::min(std::min(q[1].lo * p_lo, q[1].lo * p_hi), std::min(q[1].hi * p_lo, q[1].hi * p_hi));
         // max and min over X of (a du^2 + 2 b du dv + c dv^2) / 2, a, b, c in q
-        const double q_hi = below ? 0.0 : 0.5 * (std::max(q[0].hi, 0.0) * uu + 2.0 * b * uv + std::max(q[2].hi, 0.0) * vv);
-        const double q_lo = above ? 0.0 : -0.5 * (std::max(-q[0].lo, 0.0) * uu + 2.0 * b * uv + std::max(-q[2].lo, 0.0) * vv);
+        const double q_hi = below ? 0.0 : 0.5 * (std::max(q[0].hi, 0.0) * uu + 2.0 * b_hi + std::max(q[2].hi, 0.0) * vv);
+        const double q_lo = above ? 0.0 : 0.5 * (std::min(q[0].lo, 0.0) * uu + 2.0 * b_lo + std::min(q[2].lo, 0.0) * vv);
+        // The linear term over X (zero for the tangent plane but for rounding)
+        const double cu = dot(n, e.fu), cv = dot(n, e.fv);
+        const double lin_hi = std::max(-cu * x.u_lo, cu * x.u_hi) + std::max(-cv * x.v_lo, cv * x.v_hi),
+                     lin_lo = std::min(-cu * x.u_lo, cu * x.u_hi) + std::min(-cv * x.v_lo, cv * x.v_hi);
         const Vec3 w = e.p - o;
         const double g = dot(n, w);
-        const double lin = std::abs(dot(n, e.fu)) * du + std::abs(dot(n, e.fv)) * dv;
         const double err = slack * s + Round * (std::abs(g) + s * (norm(w) + norm(e.fu) * du + norm(e.fv) * dv) +
                                                 std::abs(q_lo) + std::abs(q_hi));
-        double hi = g + lin + q_hi + err, lo = g - lin + q_lo - err;
+        double hi = g + lin_hi + q_hi + err, lo = g + lin_lo + q_lo - err;
         hi += std::abs(hi) * Round;
         lo -= std::abs(lo) * Round;
         if (!(nd > 0.0)) return lo <= 0.0 && hi >= 0.0;
@@ -140,43 +161,131 @@ struct RectCertificate {
         return t_lo <= t_hi;
     }
 
+    /// The determinant of J's interval matrix (middle jm, radii jr) excludes
+    /// 0: every matrix of it is regular (for 2 x 2 exactly the set's range:
+    /// each entry appears once), so G is one-to-one on X (mean-value theorem).
+    static bool regular(const double jm[2][2], const double jr[2][2]) {
+        const Interval j00(jm[0][0] - jr[0][0], jm[0][0] + jr[0][0]), j01(jm[0][1] - jr[0][1], jm[0][1] + jr[0][1]),
+                       j10(jm[1][0] - jr[1][0], jm[1][0] + jr[1][0]), j11(jm[1][1] - jr[1][1], jm[1][1] + jr[1][1]);
+        return !(j00 * j11 - j01 * j10).contains(0.0);
+    }
+
+    /// The ray crosses X at most once, from F_u, F_v at m and their radii
+    /// over X alone: all a caller that holds a root in X needs to know.
+    static bool one_to_one(const Vec3 &e1, const Vec3 &e2, const Vec3 &fu, const Vec3 &fv, const Vec3 &ru,
+                           const Vec3 &rv) {
+        const Vec3 *rows[2] = { &e1, &e2 };
+        const double nfu = std::abs(fu.x) + std::abs(fu.y) + std::abs(fu.z),
+                     nfv = std::abs(fv.x) + std::abs(fv.y) + std::abs(fv.z);
+        double jm[2][2], jr[2][2];
+        for (int r = 0; r < 2; ++r) {
+            const Vec3 &n = *rows[r], an = abs3(n);
+            const double s = an.x + an.y + an.z;
+            jm[r][0] = dot(n, fu);
+            jm[r][1] = dot(n, fv);
+            jr[r][0] = dot(an, ru) * (1 + Round) + Round * s * nfu;
+            jr[r][1] = dot(an, rv) * (1 + Round) + Round * s * nfv;
+        }
+        return regular(jm, jr);
+    }
+
+    /**
+     * A ray that starts at the surface (o near F(p), p in X) has no other
+     * root in X with t in [t0, t1], whatever the part's shape (a saddle
+     * too), when X is small against its curvature along the ray. With
+     * Delta = (u - p_u, v - p_v) = D s (D = diag(hu, hv), rho = |s|_inf <=
+     * rho_max over X) and F(x) = F(p) + J Delta + R, |R_a| <= rem_a rho^2,
+     * a root o + t d = F(x) has
+     *   - in the tangent plane: s = (A J D)^-1 A (w + t d - R), A = D^-1 J^+,
+     *     w = o - F(p): rho <= alpha + beta t + gamma rho^2, so rho <= k (alpha
+     *     + beta t) while the other branch of that quadratic lies beyond rho_max;
+     *   - along the normal n: t |n . d| <= |n . w| + lambda rho + kappa rho^2.
+     * Both hold only if f(t) = nu + lambda k c + kappa k^2 c^2 - t |n . d| >= 0,
+     * c = alpha + beta t: f is convex, so f(t0) < 0 and f(t1) < 0 leave no
+     * root in [t0, t1]. F, F_u, F_v at p: e; rho_max, rem as above.
+     */
+    static bool departure(const Vec3 &o, const Vec3 &d, const SurfacePoint &e, double hu, double hv, double rho_max,
+                          const Vec3 &rem, const Vec3f *second, double slack, double t0, double t1) {
+        const Vec3 &fu = e.fu, &fv = e.fv;
+        const double a = dot(fu, fu), b = dot(fu, fv), c = dot(fv, fv), det = a * c - b * b;
+        if (!(det > 0.0) || !(hu > 0.0) || !(hv > 0.0)) return false;
+        // A: rows of the left inverse (J^T J)^-1 J^T, scaled by D^-1
+        const Vec3 A0 = (fu * c - fv * b) * (1.0 / (det * hu)), A1 = (fv * a - fu * b) * (1.0 / (det * hv));
+        // A J D = I up to rounding: its distance from I, allowed for
+        const double m00 = dot(A0, fu) * hu, m01 = dot(A0, fv) * hv, m10 = dot(A1, fu) * hu, m11 = dot(A1, fv) * hv;
+        const double off = std::max(std::abs(m00 - 1.0) + std::abs(m01), std::abs(m10) + std::abs(m11 - 1.0)) + 1e-12;
+        if (!(off < 0.5)) return false;
+        const double grow = (1.0 + Round) / (1.0 - off);
+        const Vec3 w = o - e.p, aA0 = abs3(A0), aA1 = abs3(A1);
+        const double s0 = aA0.x + aA0.y + aA0.z, s1 = aA1.x + aA1.y + aA1.z;
+        const double alpha = (std::max(std::abs(dot(A0, w)) + s0 * slack, std::abs(dot(A1, w)) + s1 * slack) +
+                              Round * std::max(s0, s1) * norm(w)) * grow,
+                     beta = std::max(std::abs(dot(A0, d)), std::abs(dot(A1, d))) * grow +
+                            Round * std::max(s0, s1) * norm(d),
+                     gamma = std::max(dot(aA0, rem), dot(aA1, rem)) * grow;
+        // The other branch, rho >= (1 + sqrt(disc)) / (2 gamma), beyond X for every t <= t1
+        const double disc = 1.0 - 4.0 * gamma * (alpha + beta * t1);
+        if (!(disc > 0.0)) return false;
+        const double root_disc = std::sqrt(disc) * (1 - 1e-12);
+        if (!(1.0 + root_disc > 2.0 * gamma * rho_max * (1 + 1e-12))) return false;
+        const double k = 2.0 / (1.0 + root_disc);
+        // Along the normal
+        const Vec3 n = cross(fu, fv), an = abs3(n);
+        const double sn = an.x + an.y + an.z, nd = std::abs(dot(n, d)) * (1 - Round) - Round * sn * norm(d);
+        if (!(nd > 0.0)) return false;
+        Interval q[3];
+        bool below, above;
+        curvature(n, second, q, below, above);
+        const double kappa = 0.5 * (q[0].mag() * hu * hu + 2.0 * q[1].mag() * hu * hv + q[2].mag() * hv * hv) * (1 + Round) +
+                             dot(an, rem) * Round;
+        const double lambda = (std::abs(dot(n, fu)) * hu + std::abs(dot(n, fv)) * hv) * (1 + Round) +
+                              Round * sn * (norm(fu) * hu + norm(fv) * hv);
+        const double nu = (std::abs(dot(n, w)) + sn * slack) * (1 + Round) + Round * sn * norm(w);
+        auto f = [&](double t) {
+            const double cc = (alpha + beta * t) * k;
+            return nu + lambda * cc + kappa * cc * cc - t * nd;
+        };
+        const double f0 = f(t0), f1 = f(t1);
+        return f0 < -Round * std::abs(t0 * nd) && f1 < -Round * std::abs(t1 * nd);
+    }
+
     static RectCertificate certify(const Vec3 &o, const Vec3 &d, const Vec3 &e1, const Vec3 &e2,
                                    double inv_dd, const LocalModel &x) {
         RectCertificate c;
         const Vec3 &fu = x.at.fu, &fv = x.at.fv;
         const Vec3 w = x.at.p - o;
         const Vec3 *rows[3] = { &e1, &e2, &d };
-        double gm[3], gerr[3], jm[2][2], jr[2][2], grem[2];
+        double gm[3], gerr[3], jm[2][2], jr[2][2];
         const double nw = norm(w) + 1e-300, nfu = norm(fu), nfv = norm(fv);
         for (int r = 0; r < 3; ++r) {
             const Vec3 &n = *rows[r];
             const double s = std::abs(n.x) + std::abs(n.y) + std::abs(n.z);
-            const double g = dot(n, w), ju = dot(n, fu), jv = dot(n, fv);
-            const double err = x.slack * s + Round * (std::abs(g) + s * nw);
-            // |G_r - G_r(m)| over X: the linear part plus the remainder
+            const double g = dot(n, w), ju = dot(n, fu), jv = dot(n, fv), gs = g + dot(n, x.sag);
             const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
+            const double err = x.slack * s + Round * (std::abs(g) + s * nw + dot(an, abs3(x.sag)));
+            // G_r over X: G_r(m) and the sag, the linear part and the remainder's radius around them
             const double spread = (std::abs(ju) * (x.hu + x.eu) + std::abs(jv) * (x.hv + x.ev) + dot(an, x.rem)) * (1 + Round);
-            if (r < 2 && std::abs(g) > spread + err) {
+            if (r < 2 && std::abs(gs) > spread + err) {
                 c.verdict = NoRoot;
                 return c;
             }
             gm[r] = g;
             gerr[r] = err;
             if (r < 2) {
-                grem[r] = dot(an, x.rem) * (1 + Round);
                 jm[r][0] = ju;
                 jm[r][1] = jv;
                 jr[r][0] = dot(an, x.ru) * (1 + Round) + Round * s * nfu;
                 jr[r][1] = dot(an, x.rv) * (1 + Round) + Round * s * nfv;
             } else {
-                c.t_lo = (g - spread - err) * inv_dd;
-                c.t_hi = (g + spread + err) * inv_dd;
+                c.t_lo = (gs - spread - err) * inv_dd;
+                c.t_hi = (gs + spread + err) * inv_dd;
                 c.t_lo -= std::abs(c.t_lo) * Round;
                 c.t_hi += std::abs(c.t_hi) * Round;
             }
         }
         for (int a = 0; a < 3; ++a)
-            c.size = std::max(c.size, std::abs(fu[a]) * x.hu + std::abs(fv[a]) * x.hv + x.rem[a]);
+            c.size = std::max(c.size, std::abs(fu[a]) * x.hu + std::abs(fv[a]) * x.hv + std::abs(x.sag[a]) + x.rem[a]);
+
 
         // Krawczyk, Y the inverse of J's middle
         const double det = jm[0][0] * jm[1][1] - jm[0][1] * jm[1][0];
@@ -190,7 +299,7 @@ struct RectCertificate {
         const double h[2] = { x.hu, x.hv }, he[2] = { x.hu + x.eu, x.hv + x.ev };
         const double s1 = std::abs(e1.x) + std::abs(e1.y) + std::abs(e1.z),
                      s2 = std::abs(e2.x) + std::abs(e2.y) + std::abs(e2.z);
-        double B[2][2], kk[2];
+        double B[2][2], kk[2], kc[2];
         for (int r = 0; r < 2; ++r) {
             const double y0 = c.Y[r][0], y1 = c.Y[r][1], ay0 = std::abs(y0), ay1 = std::abs(y1);
             const Vec3 q = e1 * y0 + e2 * y1;
@@ -204,23 +313,36 @@ struct RectCertificate {
             const double rounded = Round * (ay0 * s1 + ay1 * s2);
             B[r][0] = (dot(aq, x.ru) + rounded * nfu) * (1 + Round) + cond;
             B[r][1] = (dot(aq, x.rv) + rounded * nfv) * (1 + Round) + cond;
-            c.kc[r] = -(y0 * gm[0] + y1 * gm[1]);
+            kc[r] = -(y0 * gm[0] + y1 * gm[1]);
             const double gerr_y = ay0 * gerr[0] + ay1 * gerr[1];
-            /* The Newton step from m on the linear model, off by at most
-               Y applied to the remainder: no root of G in X unless that box
-               meets X (Taylor's form: half the mean-value form's width) */
-            const double taylor = (gerr_y + dot(aq, x.rem) + Round * std::abs(c.kc[r])) * (1 + Round) + cond * h[r];
-            if (std::abs(c.kc[r]) - taylor > he[r] && std::isfinite(taylor)) {
+            /* The Newton step from m on the linear model with the sag, off by
+               at most Y applied to the remainder's radius: no root of G in X
+               unless that box meets X (Taylor's form: half the mean-value
+               form's width, or less) */
+            const double tc = kc[r] - dot(q, x.sag);
+            const double taylor = (gerr_y + dot(aq, x.rem) + Round * (std::abs(kc[r]) + dot(aq, abs3(x.sag)))) * (1 + Round) +
+                                  cond * h[r];
+            if (std::abs(tc) - taylor > he[r] && std::isfinite(taylor)) {
                 c.verdict = NoRoot;
                 return c;
             }
-            const double krawczyk = (gerr_y + B[r][0] * x.hu + B[r][1] * x.hv + Round * std::abs(c.kc[r])) * (1 + Round);
-            if (std::abs(c.kc[r]) - krawczyk > he[r] && std::isfinite(krawczyk)) {
+            const double krawczyk = (gerr_y + B[r][0] * x.hu + B[r][1] * x.hv + Round * std::abs(kc[r])) * (1 + Round);
+            if (std::abs(kc[r]) - krawczyk > he[r] && std::isfinite(krawczyk)) {
                 c.verdict = NoRoot;  // K misses X
                 return c;
             }
-            // Every root in X lies within both boxes: keep the narrower
-            c.kr[r] = std::min(krawczyk, taylor);
+            // Every root in X lies within both boxes: keep what they share
+            double lo = std::max(kc[r] - krawczyk, tc - taylor), hi = std::min(kc[r] + krawczyk, tc + taylor);
+            if (!(lo <= hi)) {
+                if (std::isfinite(taylor)) {
+                    c.verdict = NoRoot;
+                    return c;
+                }
+                lo = kc[r] - krawczyk;
+                hi = kc[r] + krawczyk;
+            }
+            c.kc[r] = 0.5 * (lo + hi);
+            c.kr[r] = 0.5 * (hi - lo) * (1 + Round) + Round * std::abs(c.kc[r]);
             kk[r] = krawczyk;
         }
         /* |I - Y J| <= B entry by entry over X: every matrix of J is regular
@@ -228,17 +350,9 @@ struct RectCertificate {
            and their product less b01 b10 all positive) */
         const double m00 = 1.0 - B[0][0], m11 = 1.0 - B[1][1];
         const bool contracts = m00 > 1e-9 && m11 > 1e-9 && m00 * m11 * (1 - 1e-12) > B[0][1] * B[1][0] * (1 + 1e-12);
-        /* Every matrix of the interval matrix J is regular when its
-           determinant's enclosure excludes 0 (for 2 x 2 exactly the set's
-           range: each entry appears once); then G is one-to-one on X */
-        if (!contracts) {
-            const Interval j00(jm[0][0] - jr[0][0], jm[0][0] + jr[0][0]), j01(jm[0][1] - jr[0][1], jm[0][1] + jr[0][1]),
-                           j10(jm[1][0] - jr[1][0], jm[1][0] + jr[1][0]), j11(jm[1][1] - jr[1][1], jm[1][1] + jr[1][1]);
-            const Interval dj = j00 * j11 - j01 * j10;
-            if (dj.contains(0.0)) return c;
-        }
+        if (!contracts && !regular(jm, jr)) return c;
         // K itself (not the Taylor box, which bounds roots, not K's image) inside X: Brouwer
-        const bool inside = std::abs(c.kc[0]) + kk[0] < x.hu && std::abs(c.kc[1]) + kk[1] < x.hv;
+        const bool inside = std::abs(kc[0]) + kk[0] < x.hu && std::abs(kc[1]) + kk[1] < x.hv;
         c.verdict = inside ? Unique : AtMostOne;
         return c;
     }

@@ -158,6 +158,69 @@ def test_no_self_intersection_acne(variant_llvm):
     assert np.median(np.abs(t2[ok] - t_true[ok])) <= 1e-5
 
 
+def _saddle_crossings(o, w, k):
+    """First t > 1e-4 where o + t w meets z = k (x^2 - y^2) over |x|, |y| <= 1
+    (a quadratic in t), and the cosine with the saddle's normal there."""
+    a = -k * (w[:, 0] ** 2 - w[:, 1] ** 2)
+    b = w[:, 2] - 2 * k * (o[:, 0] * w[:, 0] - o[:, 1] * w[:, 1])
+    c = o[:, 2] - k * (o[:, 0] ** 2 - o[:, 1] ** 2)
+    t_best = np.full(len(o), np.inf)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        disc = np.sqrt(b * b - 4 * a * c)
+        q = -0.5 * (b + np.copysign(disc, b))  # the stable pair of roots
+        for t in (q / a, c / q, np.where(np.abs(a) < 1e-300, -c / b, np.nan)):
+            x = o + t[:, None] * w
+            ok = (t > 1e-4) & (np.abs(x[:, 0]) <= 1) & (np.abs(x[:, 1]) <= 1) & np.isfinite(t)
+            t_best = np.where(ok & (t < t_best), t, t_best)
+    x = o + np.where(np.isfinite(t_best), t_best, 0)[:, None] * w
+    n = np.c_[-2 * k * x[:, 0], 2 * k * x[:, 1], np.ones(len(o))]
+    cos = np.abs(np.sum(n * w, axis=1)) / np.linalg.norm(n, axis=1)
+    return t_best, cos
+
+
+@pytest.mark.parametrize("k", [0.5, 2.0])
+def test_rays_spawned_from_a_saddle_meet_it_again(variant_llvm, k):
+    """z = k (u^2 - v^2) curves up along u and down along v: a ray leaving it
+    at a shallow angle meets it again a little farther (the saddle keeps to
+    no side of its tangent plane, so no plane proves that crossing away).
+    Against the closed form (a quadratic in t): every spawned ray that meets
+    the saddle again away from grazing hits it there, and none hits it where
+    it does not (at its own origin: acne)."""
+    scene = mi.load_dict({"type": "scene", "s": {
+        "type": "vectorsurface", "x": "u", "y": "v", "z": "k*(u*u - v*v)",
+        "u_min": -1, "u_max": 1, "v_min": -1, "v_max": 1, "k": k}})
+    rng = np.random.default_rng(21)
+    n = 40_000
+    xy = rng.uniform(-0.9, 0.9, (n, 2))
+    o = np.c_[xy, np.full(n, 3.0)].astype(np.float32)
+    d = np.tile(np.array([0, 0, -1], np.float32), (n, 1))
+    si = scene.ray_intersect(mi_rays(o, d))
+    assert np.array(si.is_valid()).all()
+    nrm = np.stack([np.array(si.n[i]) for i in range(3)], axis=1).astype(np.float64)
+    # directions on the normal's side, most of them shallow (1 to 30 degrees)
+    tangent = np.cross(nrm, rng.normal(size=(n, 3)))
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    elevation = np.radians(np.where(rng.random(n) < 0.8, rng.uniform(1, 30, n), rng.uniform(30, 89, n)))
+    w = (np.cos(elevation)[:, None] * tangent + np.sin(elevation)[:, None] * nrm).astype(np.float32)
+    ray2 = si.spawn_ray(mi.Vector3f(*[mi.Float(w[:, i]) for i in range(3)]))
+    si2 = scene.ray_intersect(ray2)
+    valid2 = np.array(si2.is_valid())
+    t2 = np.array(si2.t, dtype=np.float64)
+    o2 = np.stack([np.array(ray2.o[i]) for i in range(3)], axis=1).astype(np.float64)
+    w64 = np.stack([np.array(ray2.d[i]) for i in range(3)], axis=1).astype(np.float64)
+    t_true, cos = _saddle_crossings(o2, w64, k)
+    meets = np.isfinite(t_true)
+    assert meets.mean() > 0.1  # the case is exercised
+    firm = meets & (cos >= 0.05) & (t_true > 1e-3)
+    missed = firm & ~valid2
+    assert np.count_nonzero(missed) == 0, f"{np.count_nonzero(missed)} of {np.count_nonzero(firm)} crossings missed"
+    err = np.abs(t2[firm] - t_true[firm]) / (1 + t_true[firm])
+    assert err.max() <= 1e-5, f"max t error {err.max():.2e}"
+    # no hit where the ray meets nothing (but grazing tangencies within float resolution)
+    stray = valid2 & ~meets
+    assert np.count_nonzero(stray) == 0, f"{np.count_nonzero(stray)} hits where the ray meets nothing"
+
+
 KLEIN = {"type": "vectorsurface",
          "x": "(a + cos(u/2)*sin(v) - sin(u/2)*sin(2*v))*cos(u)",
          "y": "(a + cos(u/2)*sin(v) - sin(u/2)*sin(2*v))*sin(u)",

@@ -181,9 +181,9 @@ int main(int argc, char **argv) {
         const Counters &c = counters;
         double N = std::max<size_t>(n, 1);
         printf("    per ray: pieces %.3f, Newton runs %.3f, evaluations %.3f (%.3f of them in %.3f searches); "
-               "proved by a tangent plane %.3f; whole rectangle: no root %.3f, at most one %.3f, unknown %.3f\n",
+               "proved by a tangent plane %.3f, by departure %.3f; whole rectangle: no root %.3f, at most one %.3f, unknown %.3f\n",
                c.pieces / N, c.newton / N, (c.evals + c.boxes) / N, c.boxes / N, c.searches / N,
-               (c.plane_settled + c.plane_nearest) / N, c.excluded / N, (c.whole_unique + c.whole_at_most_one) / N,
+               (c.plane_settled + c.plane_nearest) / N, c.departed / N, c.excluded / N, (c.whole_unique + c.whole_at_most_one) / N,
                c.whole_unknown / N);
 #endif
     }
