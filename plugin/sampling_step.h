@@ -206,6 +206,34 @@ public:
             throw TreeError(not_finite_message(w.g, m_grid[w.g].u_of(s, w.k),
                                                m_grid[w.g].v_of(s, w.l)));
         }
+        flatten_noise();
+    }
+
+    /* A coordinate constant but for rounding (v / v, u^0) jitters by a few
+       ulps: every sample would be an extremum, splitting the octree to
+       max_depth. One whose samples all lie within 2^-44 of the largest
+       coordinate (a few hundred ulps) and 2^-30 of the box is made constant.
+       Only a whole coordinate: the noise of sin(2 pi) on a Moebius seam keeps
+       its two ridges apart. */
+    void flatten_noise() {
+        const size_t n = (size_t) m_samples;
+        double lo[3] = { 1e300, 1e300, 1e300 }, hi[3] = { -1e300, -1e300, -1e300 };
+        for (size_t i = 0; i < n; ++i)
+            for (int a = 0; a < 3; ++a) {
+                lo[a] = std::min(lo[a], (double) m_pos[3 * i + a]);
+                hi[a] = std::max(hi[a], (double) m_pos[3 * i + a]);
+            }
+        double magnitude = 0, size = 0;
+        for (int a = 0; a < 3; ++a) {
+            magnitude = std::max(magnitude, std::abs(m_origin[a]) +
+                                                std::max(std::abs(lo[a]), std::abs(hi[a])));
+            size = std::max(size, hi[a] - lo[a]);
+        }
+        const double noise = std::min(std::ldexp(magnitude, -44), std::ldexp(size, -30));
+        for (int a = 0; a < 3; ++a) {
+            if (hi[a] - lo[a] > 0 && hi[a] - lo[a] <= noise)
+                for (size_t i = 0; i < n; ++i) m_pos[3 * i + a] = 0.f;
+        }
     }
 
     // Neighbour (k + dk, l + dl) of a sample of surface g, with wrap-around;

@@ -76,17 +76,26 @@ public:
         std::vector<uint32_t> flags(surfaces.size(), 0);
         m_pieces = {};
         const int P = surfaces.size() > 1 ? 16 : 64;
+        auto piece = [P](const vecsurf::Surface &S, int e, int i, int end) {
+            return vecsurf::edge_point(S, e, (double) (i + end) / P);
+        };
+        std::vector<double> length(P);
         for (size_t k = 0; k < surfaces.size(); ++k) {
             const vecsurf::Surface &S = surfaces[k];
             flags[k] = (S.wrap_u ? WrapU : 0u) | (S.wrap_v ? WrapV : 0u);
             for (int e = 0; e < 4; ++e) {
                 if (!vecsurf::is_perimeter(surfaces, k, e, 1e-7 * diag)) continue;
+                double total = 0;
+                for (int i = 0; i < P; ++i)
+                    total += length[i] = vecsurf::edge_length(S, e, piece(S, e, i, 0),
+                                                              piece(S, e, i, 1));
+                // An edge shorter than detect_edges' point (1e-9 of the box) that
+                // is no pole has no silhouette to sample; with only such edges the
+                // table of pieces would have no mass
+                if (!(total > 1e-9 * diag) || !std::isfinite(total)) continue;
                 flags[k] |= 1u << e;
-                for (int i = 0; i < P; ++i) {
-                    UV a = vecsurf::edge_point(S, e, (double) i / P),
-                       b = vecsurf::edge_point(S, e, (double) (i + 1) / P);
-                    m_pieces.push(k, (uint32_t) e, a, b, vecsurf::edge_length(S, e, a, b));
-                }
+                for (int i = 0; i < P; ++i)
+                    m_pieces.push(k, (uint32_t) e, piece(S, e, i, 0), piece(S, e, i, 1), length[i]);
             }
         }
         m_pieces.upload();

@@ -311,6 +311,14 @@ public:
         for (auto &s : moved)
             for (int a = 0; a < 3; ++a) s.to_world[a][3] = 0.0;
 
+        // Refused before the tree, too: a curve's tree, split on the noise of
+        // its rounding, can take seconds
+        vecsurf::AreaCells cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
+        vecsurf::Vec3 lo, hi;
+        if (std::isfinite(cells.total) && vecsurf::figure_bounds(surfaces, lo, hi) &&
+            vecsurf::norm(hi - lo) > 0 && std::isfinite(vecsurf::norm(hi - lo)))
+            refuse_without_area(cells.total, vecsurf::norm(hi - lo));
+
         vecsurf::TreeParameters params = m_params;
         try {
             for (size_t k = 0; k < moved.size(); ++k) {
@@ -334,16 +342,9 @@ public:
         }
         m_min_distance_used = tree().stats.min_distance;
         m_encoding = std::make_unique<vecsurf::HitEncoding>(surfaces.size());
-        m_area_cells = vecsurf::integrate_cell_areas(surfaces, AreaCellsPerSide());
+        refuse_without_area(cells.total, tree().scale);
+        m_area_cells = std::move(cells);
         m_surface_area = m_area_cells.total;
-        // An area below 1e-20 of the box's squared size is none to single precision
-        // (the area table Mitsuba samples): a surface flattened to a curve
-        const double box_size = tree().scale;
-        if (!(m_surface_area > 1e-20 * box_size * box_size) || !std::isfinite(m_surface_area))
-            Throw("vectorsurface: the surface has no area (%g against a box of size %g: F_u x "
-                  "F_v = 0 everywhere on its ranges, or nearly, so that x, y and z describe a "
-                  "curve or a point, not a surface); check that x, y and z depend on both u and v",
-                  m_surface_area, box_size);
         m_interaction.upload(surfaces);
         m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
         m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);
@@ -351,6 +352,16 @@ public:
         m_shape_type = m_silhouettes.projection_type();
         m_built_to_world = m_to_world.scalar();
         ++m_builds;
+    }
+
+    static void refuse_without_area(double area, double box_size) {
+        // An area below 1e-20 of the box's squared size is none to single precision
+        // (the area table Mitsuba samples): a surface flattened to a curve
+        if (!(area > 1e-20 * box_size * box_size) || !std::isfinite(area))
+            Throw("vectorsurface: the surface has no area (%g against a box of size %g: F_u x "
+                  "F_v = 0 everywhere on its ranges, or nearly, so that x, y and z describe a "
+                  "curve or a point, not a surface); check that x, y and z depend on both u and v",
+                  area, box_size);
     }
 
     static double bbox_diagonal_estimate(const std::vector<vecsurf::Surface> &surfaces) {
