@@ -82,6 +82,7 @@ struct RectCertificate {
     static constexpr double Round = 1e-13;
 
     static Vec3 abs3(const Vec3 &a) { return Vec3(std::abs(a.x), std::abs(a.y), std::abs(a.z)); }
+    static double l1(const Vec3 &a) { return std::abs(a.x) + std::abs(a.y) + std::abs(a.z); }
 
     /**
      * The side of a tangent plane that F keeps to over X. At a point p of X
@@ -106,14 +107,15 @@ struct RectCertificate {
     static void curvature(const Vec3 &n, const Vec3f *second, Interval q[3], bool &below, bool &above) {
         for (int k = 0; k < 3; ++k) {
             const Vec3f &lo = second[2 * k], &hi = second[2 * k + 1];
-            double mid = 0.0, rad = 0.0, mag = 0.0;
+            double top = 0.0, bottom = 0.0, mag = 0.0;
             for (int a = 0; a < 3; ++a) {
-                mid += n[a] * (0.5 * (lo[a] + hi[a]));
-                rad += std::abs(n[a]) * (0.5 * (hi[a] - lo[a]));
-                mag += std::abs(n[a]) * std::max(-lo[a], hi[a]);
+                const double x = n[a] * lo[a], y = n[a] * hi[a];
+                top += std::max(x, y);
+                bottom += std::min(x, y);
+                mag += std::max(std::abs(x), std::abs(y));
             }
             const double err = Round * mag;
-            q[k] = Interval(mid - rad - err, mid + rad + err);
+            q[k] = Interval(bottom - err, top + err);
         }
         const double b = q[1].mag();
         below = q[0].hi <= 0.0 && q[2].hi <= 0.0 && q[0].hi * q[2].hi >= b * b * (1 + Round);
@@ -149,7 +151,8 @@ struct RectCertificate {
                      lin_lo = std::min(-cu * x.u_lo, cu * x.u_hi) + std::min(-cv * x.v_lo, cv * x.v_hi);
         const Vec3 w = e.p - o;
         const double g = dot(n, w);
-        const double err = slack * s + Round * (std::abs(g) + s * (norm(w) + norm(e.fu) * du + norm(e.fv) * dv) +
+        // (L1 norms: bounds of the Euclidean ones without a square root)
+        const double err = slack * s + Round * (std::abs(g) + s * (l1(w) + l1(e.fu) * du + l1(e.fv) * dv) +
                                                 std::abs(q_lo) + std::abs(q_hi));
         double hi = g + lin_hi + q_hi + err, lo = g + lin_lo + q_lo - err;
         hi += std::abs(hi) * Round;
