@@ -425,9 +425,9 @@ private:
         if (!pc.one_sided || !st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
         const Surface &S = m_s[pc.surface];
         const RayD &ray = pr.ray;
-        const double res = 1e-7 * m_tree.scale, slack = 1e-12 * m_tree.scale;
-        const double eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(st.last.fu) + 1e-300)),
-                     ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(st.last.fv) + 1e-300));
+        const double slack = 1e-12 * m_tree.scale;
+        double eu, ev;
+        edge_tolerance(S, st.last, eu, ev);
         const Span span{ st.last_u - pc.u0 + eu, pc.u1 - st.last_u + eu, st.last_v - pc.v0 + ev, pc.v1 - st.last_v + ev };
         // Every root of the rectangle lies in the piece's box
         double t_lo = box_t.lo, t_hi = box_t.hi;
@@ -466,15 +466,14 @@ private:
     bool departed(const PreparedRay &pr, const Piece &pc, const Outcome &st, const Range &box_t) const {
         if (!st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
         const Surface &S = m_s[pc.surface];
-        const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0), res = 1e-7 * m_tree.scale;
-        const double eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(st.last.fu) + 1e-300)),
-                     ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(st.last.fv) + 1e-300));
+        const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
+        double eu, ev;
+        edge_tolerance(S, st.last, eu, ev);
         const double rho = std::max((std::max(st.last_u - pc.u0, pc.u1 - st.last_u) + eu) / hu,
                                     (std::max(st.last_v - pc.v0, pc.v1 - st.last_v) + ev) / hv);
-        Vec3 rem;
-        for (int a = 0; a < 3; ++a)
-            rem[a] = 0.5 * (std::max(-pc.uu_lo[a], pc.uu_hi[a]) * hu * hu + 2.0 * std::max(-pc.uv_lo[a], pc.uv_hi[a]) * hu * hv +
-                            std::max(-pc.vv_lo[a], pc.vv_hi[a]) * hv * hv) * (1 + 1e-12);
+        Vec3 muu, muv, mvv;
+        second_magnitudes(pc, muu, muv, mvv);
+        const Vec3 rem = (muu * (hu * hu) + muv * (2.0 * hu * hv) + mvv * (hv * hv)) * (0.5 * (1 + 1e-12));
         const double t1 = std::min(box_t.hi, pr.ray.maxt);
         if (!(t1 >= pr.origin_zone)) return true;  // nothing of the piece in range
         return RectCertificate::departure(pr.ray.o, pr.ray.d, st.last, hu, hv, rho, rem, &pc.uu_lo,
@@ -497,14 +496,14 @@ private:
             edge_tolerance(x, S);
             x.second = pc.one_sided ? &pc.uu_lo : nullptr;  // the tangent plane's proof: worth trying
             const double uu = hu * hu, uv = 2.0 * hu * hv, vv = hv * hv;
+            Vec3 muu, muv, mvv;
+            second_magnitudes(pc, muu, muv, mvv);
+            x.ru = muu * hu + muv * hv;
+            x.rv = muv * hu + mvv * hv;
             for (int a = 0; a < 3; ++a) {
-                const double muu = std::max(-pc.uu_lo[a], pc.uu_hi[a]), muv = std::max(-pc.uv_lo[a], pc.uv_hi[a]),
-                             mvv = std::max(-pc.vv_lo[a], pc.vv_hi[a]);
-                x.ru[a] = muu * hu + muv * hv;
-                x.rv[a] = muv * hu + mvv * hv;
                 // (F_uu du^2 + 2 F_uv du dv + F_vv dv^2) / 2 with du^2 in [0, hu^2]
-                const double lo = 0.5 * (std::min(pc.uu_lo[a], 0.0f) * uu - muv * uv + std::min(pc.vv_lo[a], 0.0f) * vv),
-                             hi = 0.5 * (std::max(pc.uu_hi[a], 0.0f) * uu + muv * uv + std::max(pc.vv_hi[a], 0.0f) * vv);
+                const double lo = 0.5 * (std::min(pc.uu_lo[a], 0.0f) * uu - muv[a] * uv + std::min(pc.vv_lo[a], 0.0f) * vv),
+                             hi = 0.5 * (std::max(pc.uu_hi[a], 0.0f) * uu + muv[a] * uv + std::max(pc.vv_hi[a], 0.0f) * vv);
                 x.sag[a] = 0.5 * (lo + hi);
                 x.rem[a] = 0.5 * (hi - lo) + 1e-12 * (std::abs(lo) + std::abs(hi));
             }
@@ -528,10 +527,20 @@ private:
     /// Roots within float resolution (1e-7 of the tree's size) beyond a
     /// part count as the part's, in parameter units at its middle (at most a
     /// millionth of the range, where F_u or F_v vanishes).
-    void edge_tolerance(LocalModel &x, const Surface &S) const {
+    void edge_tolerance(LocalModel &x, const Surface &S) const { edge_tolerance(S, x.at, x.eu, x.ev); }
+    void edge_tolerance(const Surface &S, const SurfacePoint &e, double &eu, double &ev) const {
         const double res = 1e-7 * m_tree.scale;
-        x.eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(x.at.fu) + 1e-300));
-        x.ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(x.at.fv) + 1e-300));
+        eu = std::min(1e-6 * (S.u_max - S.u_min), res / (norm(e.fu) + 1e-300));
+        ev = std::min(1e-6 * (S.v_max - S.v_min), res / (norm(e.fv) + 1e-300));
+    }
+
+    /// |F_uu|, |F_uv|, |F_vv| over the piece, coordinate by coordinate.
+    static void second_magnitudes(const Piece &pc, Vec3 &muu, Vec3 &muv, Vec3 &mvv) {
+        for (int a = 0; a < 3; ++a) {
+            muu[a] = std::max(-pc.uu_lo[a], pc.uu_hi[a]);
+            muv[a] = std::max(-pc.uv_lo[a], pc.uv_hi[a]);
+            mvv[a] = std::max(-pc.vv_lo[a], pc.vv_hi[a]);
+        }
     }
 
     RectCertificate certify(const PreparedRay &pr, const LocalModel &x) const {
@@ -548,13 +557,9 @@ private:
     /// The piece's whole rectangle holds at most one root of the ray.
     bool one_to_one(const PreparedRay &pr, const Piece &pc) const {
         const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
-        Vec3 ru, rv;
-        for (int a = 0; a < 3; ++a) {
-            const double muv = std::max(-pc.uv_lo[a], pc.uv_hi[a]);
-            ru[a] = std::max(-pc.uu_lo[a], pc.uu_hi[a]) * hu + muv * hv;
-            rv[a] = muv * hu + std::max(-pc.vv_lo[a], pc.vv_hi[a]) * hv;
-        }
-        return RectCertificate::one_to_one(pr.e1, pr.e2, pc.fu, pc.fv, ru, rv);
+        Vec3 muu, muv, mvv;
+        second_magnitudes(pc, muu, muv, mvv);
+        return RectCertificate::one_to_one(pr.e1, pr.e2, pc.fu, pc.fv, muu * hu + muv * hv, muv * hu + mvv * hv);
     }
 
     /// A part of a piece's rectangle: m +- (hu, hv), and a lower bound of t over it.
