@@ -713,8 +713,8 @@ private:
         const Vec3 w = m.p - pr.ray.o;
         for (int r = 0; r < 3; ++r) {
             const Vec3 &n = *rows[r];
-            const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
-            const double s = an.x + an.y + an.z;
+            const Vec3 an = RectCertificate::abs3(n);
+            const double s = RectCertificate::l1(n);
             const double ju = dot(n, m.fu), jv = dot(n, m.fv);
             const double g = dot(n, w) + ju * du + jv * dv + dot(n, x.sag);
             const double spread = (std::abs(ju) * (Y.hu + x.eu) + std::abs(jv) * (Y.hv + x.ev) + dot(an, x.rem)) *

@@ -131,8 +131,8 @@ struct RectCertificate {
             n = n * -1.0;
             nd = -nd;
         }
-        const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
-        const double s = an.x + an.y + an.z;
+        const Vec3 an = abs3(n);
+        const double s = l1(n);
         Interval q[3];
         bool below, above;
         curvature(n, second, q, below, above);
@@ -178,12 +178,11 @@ struct RectCertificate {
     static bool one_to_one(const Vec3 &e1, const Vec3 &e2, const Vec3 &fu, const Vec3 &fv, const Vec3 &ru,
                            const Vec3 &rv) {
         const Vec3 *rows[2] = { &e1, &e2 };
-        const double nfu = std::abs(fu.x) + std::abs(fu.y) + std::abs(fu.z),
-                     nfv = std::abs(fv.x) + std::abs(fv.y) + std::abs(fv.z);
+        const double nfu = l1(fu), nfv = l1(fv);
         double jm[2][2], jr[2][2];
         for (int r = 0; r < 2; ++r) {
             const Vec3 &n = *rows[r], an = abs3(n);
-            const double s = an.x + an.y + an.z;
+            const double s = l1(n);
             jm[r][0] = dot(n, fu);
             jm[r][1] = dot(n, fv);
             jr[r][0] = dot(an, ru) * (1 + Round) + Round * s * nfu;
@@ -220,7 +219,7 @@ struct RectCertificate {
         if (!(off < 0.5)) return false;
         const double grow = (1.0 + Round) / (1.0 - off);
         const Vec3 w = o - e.p, aA0 = abs3(A0), aA1 = abs3(A1);
-        const double s0 = aA0.x + aA0.y + aA0.z, s1 = aA1.x + aA1.y + aA1.z;
+        const double s0 = l1(A0), s1 = l1(A1);
         const double alpha = (std::max(std::abs(dot(A0, w)) + s0 * slack, std::abs(dot(A1, w)) + s1 * slack) +
                               Round * std::max(s0, s1) * norm(w)) * grow,
                      beta = std::max(std::abs(dot(A0, d)), std::abs(dot(A1, d))) * grow +
@@ -234,7 +233,7 @@ struct RectCertificate {
         const double k = 2.0 / (1.0 + root_disc);
         // Along the normal
         const Vec3 n = cross(fu, fv), an = abs3(n);
-        const double sn = an.x + an.y + an.z, nd = std::abs(dot(n, d)) * (1 - Round) - Round * sn * norm(d);
+        const double sn = l1(n), nd = std::abs(dot(n, d)) * (1 - Round) - Round * sn * norm(d);
         if (!(nd > 0.0)) return false;
         Interval q[3];
         bool below, above;
@@ -262,9 +261,9 @@ struct RectCertificate {
         const double nw = norm(w) + 1e-300, nfu = norm(fu), nfv = norm(fv);
         for (int r = 0; r < 3; ++r) {
             const Vec3 &n = *rows[r];
-            const double s = std::abs(n.x) + std::abs(n.y) + std::abs(n.z);
+            const double s = l1(n);
             const double g = dot(n, w), ju = dot(n, fu), jv = dot(n, fv), gs = g + dot(n, x.sag);
-            const Vec3 an(std::abs(n.x), std::abs(n.y), std::abs(n.z));
+            const Vec3 an = abs3(n);
             const double err = x.slack * s + Round * (std::abs(g) + s * nw + dot(an, abs3(x.sag)));
             // G_r over X: G_r(m) and the sag, the linear part and the remainder's radius around them
             const double spread = (std::abs(ju) * (x.hu + x.eu) + std::abs(jv) * (x.hv + x.ev) + dot(an, x.rem)) * (1 + Round);
@@ -300,8 +299,7 @@ struct RectCertificate {
            q_i = Y_i0 e1 + Y_i1 e2 met with F's coordinates once: tighter than
            |Y| times each row's bound where Y's entries cancel (oblique rays) */
         const double h[2] = { x.hu, x.hv }, he[2] = { x.hu + x.eu, x.hv + x.ev };
-        const double s1 = std::abs(e1.x) + std::abs(e1.y) + std::abs(e1.z),
-                     s2 = std::abs(e2.x) + std::abs(e2.y) + std::abs(e2.z);
+        const double s1 = l1(e1), s2 = l1(e2);
         double B[2][2], kk[2], kc[2];
         for (int r = 0; r < 2; ++r) {
             const double y0 = c.Y[r][0], y1 = c.Y[r][1], ay0 = std::abs(y0), ay1 = std::abs(y1);
