@@ -92,22 +92,24 @@ constexpr uint8_t NoPole = 255;
 
 struct Piece {
     uint32_t surface;           ///< which surface of the figure
+    uint8_t pole;               ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
+    bool twice_differentiable;  ///< the enclosures of F'' below are finite
+    /// n0 . F'' is definite over the rectangle (a convex or concave piece):
+    /// the iteration's tangent-plane proof is worth trying (a saddle fails it)
+    bool one_sided;
     double u0, u1, v0, v1;      ///< parameter rectangle of the piece
-    double cu, cv;              ///< its centre, the first seed
-    Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre
+    Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre (cu, cv)
     Vec3f fuu, fuv, fvv;        ///< with these, a Taylor model of F for the seeds
     Vec3f n0;                   ///< mean unit normal (zero if undefined)
-    uint8_t pole;               ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
     float h0, h1;               ///< n0 . F over the piece (an enclosure)
     Boxf aabb;                  ///< F over the piece's rectangle (an enclosure)
     /// Enclosures of F_uu, F_uv, F_vv over the rectangle, coordinate by
     /// coordinate (lo, hi), for the certificates of the iteration; the whole
     /// line where F is not twice differentiable there (abs, min, max)
     Vec3f uu_lo, uu_hi, uv_lo, uv_hi, vv_lo, vv_hi;
-    bool twice_differentiable;  ///< those enclosures are finite
-    /// n0 . F'' is definite over the rectangle (a convex or concave piece):
-    /// the iteration's tangent-plane proof is worth trying (a saddle fails it)
-    bool one_sided;
+    /// The rectangle's centre, the first seed
+    double cu() const { return 0.5 * (u0 + u1); }
+    double cv() const { return 0.5 * (v0 + v1); }
 };
 
 /// Child c (bit a set: upper half along axis a) of a box split through its centre.

@@ -307,7 +307,7 @@ public:
             // Exactly one root, in K: the simplified Newton step contracts to it
             Hit r;
             const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
-            if (polish(pr, pc, pc.cu, pc.cv, hu, hv, whole, everywhere, r) && r.t < h.t) h = r;
+            if (polish(pr, pc, pc.cu(), pc.cv(), hu, hv, whole, everywhere, r) && r.t < h.t) h = r;
             h.single = true;
             h.settled = !h.valid();
             return h;
@@ -387,7 +387,7 @@ private:
                 du = clamp(du - (jv[1] * g[0] - jv[0] * g[1]) * inv_det, -hu, hu);
                 dv = clamp(dv - (ju[0] * g[1] - ju[1] * g[0]) * inv_det, -hv, hv);
             }
-            return { clamp(pc.cu + du, pc.u0, pc.u1), clamp(pc.cv + dv, pc.v0, pc.v1) };
+            return { clamp(pc.cu() + du, pc.u0, pc.u1), clamp(pc.cv() + dv, pc.v0, pc.v1) };
         }
     };
 
@@ -551,7 +551,7 @@ private:
     /// keeps, no formula evaluated (on a surface with second derivatives).
     RectCertificate certify_piece(const PreparedRay &pr, const Piece &pc) const {
         SurfacePoint at{ pc.pc, pc.fu, pc.fv };
-        return certify(pr, local_model(pc, pc.cu, pc.cv, 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), &at));
+        return certify(pr, local_model(pc, pc.cu(), pc.cv(), 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), &at));
     }
 
     /// The piece's whole rectangle holds at most one root of the ray.
@@ -587,7 +587,7 @@ private:
         const double resolution = 1e-7 * m_tree.scale;
         Part parts[SearchStack];
         int n = 0, visited = 0;
-        Part X{ pc.cu, pc.cv, 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), whole.t_lo };
+        Part X{ pc.cu(), pc.cv(), 0.5 * (pc.u1 - pc.u0), 0.5 * (pc.v1 - pc.v0), whole.t_lo };
         RectCertificate c = whole;
         SurfacePoint m{ pc.pc, pc.fu, pc.fv };
         LocalModel x = local_model(pc, X.mu, X.mv, X.hu, X.hv, &m);
@@ -798,7 +798,7 @@ private:
         c.wraps = c.radial_is_v ? S.wrap_u : S.wrap_v;
         c.a0 = c.a_lo;
         c.scale = S.sweep[k] / (c.a_hi - c.a_lo);
-        c.phi_c = c.scale * ((c.radial_is_v ? pc.cu : pc.cv) - c.a0);
+        c.phi_c = c.scale * ((c.radial_is_v ? pc.cu() : pc.cv()) - c.a0);
         // The far side of the rectangle grown by half, within the range
         double far = c.radial_is_v ? (k == Surface::VMin ? c.vhi : c.vlo)
                                    : (k == Surface::UMin ? c.uhi : c.ulo);

@@ -4,6 +4,8 @@
     wrapped parameters); each keeps its parameter rectangle, a quadratic
     Taylor model at its centre (the seeds), and conservative bounds (a box
     and a slab around its mean normal) that reject rays before iterating.
+    A convex piece whose bounds of F'' do not show it is halved (refine):
+    the iteration's cheapest proof needs them to.
 */
 
 #pragma once
@@ -65,7 +67,7 @@ public:
                     comps[comp_of[r]].push_back(idx[s]);
                 }
                 for (auto &comp : comps)
-                    per_domain[d].push_back(make_piece(comp));
+                    refine(make_piece(comp), 0, per_domain[d]);
             }
         });
         for (size_t d = 0; d < D.size(); ++d) {
@@ -107,33 +109,109 @@ public:
         std::vector<uint32_t> ks, ls;
         ks.reserve(samples.size());
         ls.reserve(samples.size());
-        Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300), nsum;
+        Vec3 nsum;
         const uint32_t g = m_g.locate(samples[0]).g;
         const Surface &S = m_s[g];
         const SampleGrid::Grid &gr = m_g.grid(g);
         for (uint32_t i : samples) {
             ks.push_back((uint32_t) ((i - gr.offset) / gr.nv));
             ls.push_back((uint32_t) ((i - gr.offset) % gr.nv));
-            Vec3 p = m_g.sample_pos(i);
-            for (int a = 0; a < 3; ++a) {
-                lo[a] = std::min(lo[a], p[a]);
-                hi[a] = std::max(hi[a], p[a]);
-                nsum[a] += m_g.normal(i)[a];
-            }
+            for (int a = 0; a < 3; ++a) nsum[a] += m_g.normal(i)[a];
         }
         int64_t k0, k1, l0, l1;
         ring_extent(ks, gr.nu, S.wrap_u, k0, k1);
         ring_extent(ls, gr.nv, S.wrap_v, l0, l1);
 
+        // One grid step around the samples: the surface between them and the next
+        double u0 = S.u_min + gr.du * (k0 - 1), u1 = S.u_min + gr.du * (k1 + 1),
+               v0 = S.v_min + gr.dv * (l0 - 1), v1 = S.v_min + gr.dv * (l1 + 1);
+        if (!S.wrap_u) { u0 = std::max(u0, S.u_min); u1 = std::min(u1, S.u_max); }
+        if (!S.wrap_v) { v0 = std::max(v0, S.v_min); v1 = std::min(v1, S.v_max); }
+        double len = norm(nsum);
+        return piece_over(g, u0, u1, v0, v1, len > 0 ? nsum * (1.0 / len) : Vec3());
+    }
+
+    /* Refinement. The iteration proves a root the nearest with one plane,
+       the tangent plane at the root, where n . F'' (n the root's normal) is
+       definite over the piece's enclosures of F''. On a convex or concave
+       surface those enclosures can still fail it: at a pole F_vv vanishes
+       while F_uv does not, and a wide rectangle decorrelates F_uu, F_uv,
+       F_vv. Such a piece costs a search per ray (the sphere's caps: 80% of
+       its searches). It is halved, across the side F maps longer, up to
+       RefineLevels times, where the halves show the proof at a fifth more
+       of a grid of points than the piece did; elsewhere (a parabolic line
+       inside it) it stays whole, so the tree does not grow for nothing. */
+    static constexpr int RefineLevels = 2;
+    static constexpr int ProofGrid = 5;  ///< points per side where the proof is tried
+
+    void refine(const Piece &pc, int level, std::vector<Piece> &out) const {
+        const SampleGrid::Grid &gr = m_g.grid(pc.surface);
+        const bool along_u = norm(pc.fu) * (pc.u1 - pc.u0) >= norm(pc.fv) * (pc.v1 - pc.v0);
+        // Halves no narrower than two grid steps (the samples' resolution)
+        const bool splittable = (along_u ? pc.u1 - pc.u0 : pc.v1 - pc.v0) >= 4.0 * (along_u ? gr.du : gr.dv);
+        double before = 1.0;
+        if (level >= RefineLevels || !splittable || !pc.twice_differentiable || !definite_at_centre(pc) ||
+            (before = shown_fraction(pc)) >= 0.8) {
+            out.push_back(pc);
+            return;
+        }
+        const Surface &S = m_s[pc.surface];
+        std::vector<Piece> halves;
+        for (int half = 0; half < 2; ++half) {
+            double u0 = pc.u0, u1 = pc.u1, v0 = pc.v0, v1 = pc.v1;
+            if (along_u) (half ? u0 : u1) = pc.cu();
+            else (half ? v0 : v1) = pc.cv();
+            SurfacePoint c = S.eval(0.5 * (u0 + u1), 0.5 * (v0 + v1));
+            Vec3 n = cross(c.fu, c.fv), n0(pc.n0);
+            double len = norm(n);
+            n = len > 0 ? n * ((dot(n, n0) < 0 ? -1.0 : 1.0) / len) : n0;
+            refine(piece_over(pc.surface, u0, u1, v0, v1, n), level + 1, halves);
+        }
+        double after = 0;
+        for (const Piece &h : halves) after += shown_fraction(h) / (double) halves.size();
+        if (after >= before + 0.2) out.insert(out.end(), halves.begin(), halves.end());
+        else out.push_back(pc);
+    }
+
+    /// Of a ProofGrid x ProofGrid grid of the piece's points, the share where
+    /// n . F'' is definite over its enclosures, n the normal there (a point at
+    /// a pole has no normal and asks nothing).
+    double shown_fraction(const Piece &pc) const {
+        const Surface &S = m_s[pc.surface];
+        int shown = 0, asked = 0;
+        for (int i = 0; i < ProofGrid; ++i)
+            for (int j = 0; j < ProofGrid; ++j) {
+                const double a = i / (ProofGrid - 1.0), b = j / (ProofGrid - 1.0);
+                SurfacePoint c = S.eval(pc.u0 + a * (pc.u1 - pc.u0), pc.v0 + b * (pc.v1 - pc.v0));
+                Vec3 n = cross(c.fu, c.fv);
+                double len = norm(n);
+                if (!(len > 0)) continue;
+                Interval q[3];
+                bool below, above;
+                RectCertificate::curvature(n * (1.0 / len), &pc.uu_lo, q, below, above);
+                ++asked;
+                shown += below || above;
+            }
+        return asked ? shown / (double) asked : 1.0;
+    }
+
+    /// n0 . F'' of the centre's Taylor model is definite, with room to spare.
+    static bool definite_at_centre(const Piece &pc) {
+        const Vec3 n(pc.n0);
+        const double a = dot(n, Vec3(pc.fuu)), b = dot(n, Vec3(pc.fuv)), c = dot(n, Vec3(pc.fvv));
+        return a * c > 4.0 * b * b && a * c > 0.0;
+    }
+
+    /// A piece over the rectangle [u0, u1] x [v0, v1] of surface g, with mean
+    /// normal n0 (unit, or zero where undefined).
+    Piece piece_over(uint32_t g, double u0, double u1, double v0, double v1, const Vec3 &mean_normal) const {
+        const Surface &S = m_s[g];
         Piece pc;
         pc.surface = g;
-        // One grid step around the samples: the surface between them and the next
-        pc.u0 = S.u_min + gr.du * (k0 - 1);
-        pc.u1 = S.u_min + gr.du * (k1 + 1);
-        pc.v0 = S.v_min + gr.dv * (l0 - 1);
-        pc.v1 = S.v_min + gr.dv * (l1 + 1);
-        if (!S.wrap_u) { pc.u0 = std::max(pc.u0, S.u_min); pc.u1 = std::min(pc.u1, S.u_max); }
-        if (!S.wrap_v) { pc.v0 = std::max(pc.v0, S.v_min); pc.v1 = std::min(pc.v1, S.v_max); }
+        pc.u0 = u0;
+        pc.u1 = u1;
+        pc.v0 = v0;
+        pc.v1 = v1;
         // Around an edge collapsed to a point the iteration works in polar
         // coordinates about it (DomainIteration::PolarChart)
         pc.pole = NoPole;
@@ -141,24 +219,21 @@ public:
                                   pc.v1 >= S.v_max };
         for (int k = 0; k < 4 && pc.pole == NoPole; ++k)
             if (S.collapsed[k] && reaches[k]) pc.pole = (uint8_t) k;
-        pc.cu = 0.5 * (pc.u0 + pc.u1);
-        pc.cv = 0.5 * (pc.v0 + pc.v1);
-
-        SurfacePoint c = S.eval(pc.cu, pc.cv);
+        
+        SurfacePoint c = S.eval(pc.cu(), pc.cv());
         pc.pc = c.p;
         pc.fu = c.fu;
         pc.fv = c.fv;
         // Second derivatives by central differences of the exact first ones
         // (a model for seeding only: the iteration itself uses the formula)
         double hu = 0.25 * (pc.u1 - pc.u0), hv = 0.25 * (pc.v1 - pc.v0);
-        SurfacePoint a = S.eval(pc.cu + hu, pc.cv), b = S.eval(pc.cu - hu, pc.cv);
-        SurfacePoint e = S.eval(pc.cu, pc.cv + hv), f = S.eval(pc.cu, pc.cv - hv);
+        SurfacePoint a = S.eval(pc.cu() + hu, pc.cv()), b = S.eval(pc.cu() - hu, pc.cv());
+        SurfacePoint e = S.eval(pc.cu(), pc.cv() + hv), f = S.eval(pc.cu(), pc.cv() - hv);
         pc.fuu = Vec3f((a.fu - b.fu) * (0.5 / hu));
         pc.fvv = Vec3f((e.fv - f.fv) * (0.5 / hv));
         pc.fuv = Vec3f(((a.fv - b.fv) * (0.5 / hu) + (e.fu - f.fu) * (0.5 / hv)) * 0.5);
 
-        double len = norm(nsum);
-        pc.n0 = Vec3f(len > 0 ? nsum * (1.0 / len) : Vec3());
+        pc.n0 = Vec3f(mean_normal);
         Vec3 n0 = pc.n0;  // the stored (rounded) direction: the slab must hold for it
         /* Enclosures over the piece's whole rectangle X (interval.h): of F by
            the mean-value form F(c) + F_u(X) (u - cu) + F_v(X) (v - cv) met
