@@ -57,6 +57,7 @@ struct Hit {
     double u_unwrapped = 0.0, v_unwrapped = 0.0;  ///< as the iteration left them
     bool single = false;   ///< the piece's nearest root in [0, maxt] is this hit (or none)
     bool settled = false;  ///< the piece has no root in [0, maxt]
+    bool deferred = false; ///< left for after the other pieces (a shadow ray's)
     uint32_t domain = 0;
     bool valid() const { return t < std::numeric_limits<double>::infinity(); }
     /// A root at t, (u, v) as the iteration left them (unwrapped) on S.
@@ -205,8 +206,12 @@ public:
     /// is split until every part is shown free of roots or to hold exactly
     /// one, nearest parts first, so that no root nearer than the one
     /// returned is left.
+    ///
+    /// With `defer` (a shadow ray) a piece that only the whole rectangle's
+    /// certificate or a search would settle is left for later (Hit::deferred):
+    /// a root found anywhere else on the ray answers first.
     Hit intersect_piece(const PreparedRay &pr, const Piece &pc, const Box &box,
-                        bool any_hit = false) const {
+                        bool any_hit = false, bool defer = false) const {
         const RayD &ray = pr.ray;
         Hit h;
         VECSURF_COUNT(domains);
@@ -244,6 +249,7 @@ public:
             if (nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
         }
         Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, 2.0);
+        if (any_hit && st.hit) return h;  // a root: the shadow ray is blocked, nearest or not
         if (nearest_by_tangent_plane(pr, pc, st, h, box_t)) return h;
         if (pc.one_sided && st.evaluated && !in_rect(pc, st.last_u, st.last_v)) {
             /* Newton left the rectangle (to a root elsewhere, or past it):
@@ -280,6 +286,10 @@ public:
             return h;
         }
 
+        if (defer) {
+            h.deferred = true;
+            return h;
+        }
         const Box everywhere{ Vec3(-Inf, -Inf, -Inf), Vec3(Inf, Inf, Inf) };
         RectCertificate whole = certify_piece(pr, pc);
         if (whole.verdict == RectCertificate::NoRoot || whole.t_hi < pr.origin_zone || whole.t_lo > ray.maxt) {

@@ -59,25 +59,43 @@ public:
         // piece lies in several domains): nothing nearer there
         uint32_t best_piece = (uint32_t) -1;
         Settled settled;
-        for (int32_t leaf; (leaf = walk.next_leaf()) >= 0;) {
-            if (traversal_only) continue;
+        /* A shadow ray asks whether any root lies on it: the pieces only a
+           search would settle wait until the rest of the walk found none
+           (a ray spawned into a sphere meets its far side first) */
+        int32_t deferred[Deferred];
+        int n_deferred = 0;
+        auto visit = [&](int32_t leaf, bool defer) {
             const LeafPiece &lp = m_leaves[(size_t) leaf];
-            if ((lp.piece == best_piece && best.single) || settled.has(lp.piece)) continue;
             if (!pr) pr.emplace(m_iteration.prepare(ray));
             pr->ray.maxt = std::min(ray.maxt, best.t);
             Box box = m_tree.domains[lp.domain].box.expanded(m_tree.margin);
-            Hit h = m_iteration.intersect_piece(*pr, m_tree.pieces[lp.piece], box, any_hit);
+            Hit h = m_iteration.intersect_piece(*pr, m_tree.pieces[lp.piece], box, any_hit, defer);
+            if (h.deferred) {
+                deferred[n_deferred++] = leaf;
+                return false;
+            }
             if (h.settled) settled.add(lp.piece);
             if (h.t < best.t) {
                 best = h;
                 best.domain = lp.domain;
                 best_piece = lp.piece;
-                if (any_hit) break;
+                if (any_hit) return true;
                 walk.shorten(h.t);
             }
+            return false;
+        };
+        for (int32_t leaf; (leaf = walk.next_leaf()) >= 0;) {
+            if (traversal_only) continue;
+            const LeafPiece &lp = m_leaves[(size_t) leaf];
+            if ((lp.piece == best_piece && best.single) || settled.has(lp.piece)) continue;
+            if (visit(leaf, any_hit && n_deferred < Deferred)) return best;
         }
+        for (int k = 0; k < n_deferred; ++k)
+            if (!settled.has(m_leaves[(size_t) deferred[k]].piece) && visit(deferred[k], false)) break;
         return best;
     }
+
+    static constexpr int Deferred = 16;
 
     /// The last few pieces a ray crosses only outside [0, maxt].
     struct Settled {

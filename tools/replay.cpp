@@ -3,11 +3,15 @@
 
     Traces the rays a path tracer of depth 3 casts in `python -m vecsurf
     bench`'s scene (camera at (0, -4.5, 2.2), fov 35, a point light at
-    (2, -3, 4), a floor at z = -1.05 of half-width 5; cosine-weighted bounces,
-    spawned 8.94e-5 (1 + max |p|) off the surface as Mitsuba spawns them) once,
-    then replays them through the tree walk and the per-domain iteration,
-    kind by kind: camera rays, bounces and shadow rays from the shape and from
-    the floor. No Mitsuba, no Embree: what the callback costs, per ray.
+    (2, -3, 4), a constant sky, a floor at z = -1.05 of half-width 5;
+    cosine-weighted bounces, spawned 8.94e-5 (1 + max |p|) off the surface as
+    Mitsuba spawns them) once, then replays them through the tree walk and the
+    per-domain iteration, kind by kind: camera rays, bounces and shadow rays
+    from the shape and from the floor, and the shadow rays Mitsuba's `path`
+    also casts: to the sky, uniform over the sphere (half of them into the
+    shape), and to the light from below the shape's horizon (its visibility is
+    tested before the BSDF says the light is behind). No Mitsuba, no Embree:
+    what the callback costs, per ray.
 
         cmake -S . -B build -DVECSURF_REPLAY=ON && ninja -C build vecsurf_replay
         build/vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt]
@@ -57,7 +61,8 @@ struct Ray {
 };
 
 const char *kinds[] = { "camera", "bounce from shape", "bounce from floor", "shadow from shape",
-                        "shadow from floor" };
+                        "shadow from floor", "sky from shape", "sky from floor", "below from shape" };
+constexpr int Kinds = 8;
 
 Vec3 unit(const Vec3 &v) { return v * (1.0 / norm(v)); }
 
@@ -66,6 +71,8 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
     std::vector<Ray> rays;
     std::mt19937 rng(7);
     std::uniform_real_distribution<double> U(0, 1);
+    std::mt19937 rng2(11);  // the sky's own stream: the other rays stay as they were
+    std::uniform_real_distribution<double> U2(0, 1);
     const Vec3 cam(0, -4.5, 2.2), light(2, -3, 4);
     const Vec3 fwd = unit(Vec3(0, 0, 0) - cam), right = unit(cross(fwd, Vec3(0, 0, 1))), up = cross(right, fwd);
     const double tf = std::tan(0.5 * 35 * M_PI / 180);
@@ -101,6 +108,17 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
             if (dot(l, n) > 0) {
                 Vec3 so = spawn(p, n, l);
                 rays.push_back({ from == 1 ? 3 : 4, true, { so, l, norm(light - so) * (1 - 1e-4) } });
+            } else if (from == 1) {
+                /* Mitsuba's path tracer tests the light's visibility before
+                   the BSDF says the light is below the horizon */
+                Vec3 so = spawn(p, n, l);
+                rays.push_back({ 7, true, { so, l, norm(light - so) * (1 - 1e-4) } });
+            }
+            {
+                // ... and samples the constant sky uniformly over the sphere (half inward)
+                double z = 2 * U2(rng2) - 1, ph = 2 * M_PI * U2(rng2), r = std::sqrt(std::max(0.0, 1 - z * z));
+                Vec3 w(r * std::cos(ph), r * std::sin(ph), z);
+                rays.push_back({ from == 1 ? 5 : 6, true, { spawn(p, n, w), w, 1e30 } });
             }
             Vec3 t1 = unit(std::abs(n.x) > 0.5 ? cross(n, Vec3(0, 1, 0)) : cross(n, Vec3(1, 0, 0))), t2 = cross(n, t1);
             double r1 = U(rng), r2 = U(rng), rr = std::sqrt(r1), ph = 2 * M_PI * r2;
@@ -162,7 +180,7 @@ int main(int argc, char **argv) {
     printf("%s: %zu rays, tree %lu bytes; median of %d replays, ns per ray\n", which.c_str(), rays.size(),
            (unsigned long) T.memory_bytes(), repeats);
     double total = 0;
-    for (int k = 0; k < 5; ++k) {
+    for (int k = 0; k < Kinds; ++k) {
         std::vector<double> times;
         size_t n = 0, hits = 0;
         for (int r = 0; r < repeats; ++r) {
