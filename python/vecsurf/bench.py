@@ -295,6 +295,9 @@ def run(args) -> int:
 
     if getattr(args, "on_demand", False):
         return run_on_demand(args)
+    if getattr(args, "stages", False):
+        from vecsurf import stages
+        return stages.run(args)
     res, spp, rep = args.res, args.spp, args.repeats
     rows, floors = [], []
 

@@ -268,6 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--on-demand", action="store_true",
                    help="instead: diffuse and textured, normal-mapped scenes rendered with the "
                    "interaction computed on demand against compute_all (every field always)")
+    s.add_argument("--stages", action="store_true",
+                   help="instead: where a frame's time goes (walk, iteration, Embree, the JIT kernel, "
+                   "the rest), vector sphere and torus against the built-in sphere and a mesh; "
+                   "needs Linux perf")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser(
