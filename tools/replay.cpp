@@ -143,6 +143,16 @@ __attribute__((noinline)) std::pair<size_t, size_t> replay_kind(const TreeTraver
     return { n, hits };
 }
 
+/// The walk alone (traversal_only: every leaf the ray enters, no piece
+/// tried): the first of the iteration's floors. It walks farther than a
+/// trace, which stops at the nearest root.
+__attribute__((noinline)) size_t walk_alone(const TreeTraversal &tr, const std::vector<Ray> &rays) {
+    size_t hits = 0;
+    volatile bool only = true;  // (a constant would let the compiler drop the walk: it returns nothing)
+    for (const Ray &q : rays) hits += tr.intersect(q.ray, q.any_hit, only).valid();
+    return hits;
+}
+
 } // namespace
 
 int main(int argc, char **argv) {
@@ -206,4 +216,12 @@ int main(int argc, char **argv) {
 #endif
     }
     printf("all rays %.1f ms\n", total * 1e3);
+    std::vector<double> walk;
+    for (int r = 0; r < repeats; ++r) {
+        auto t0 = std::chrono::steady_clock::now();
+        walk_alone(tr, rays);
+        walk.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    }
+    std::sort(walk.begin(), walk.end());
+    printf("the walk alone (every leaf entered, no piece tried) %.1f ms\n", walk[walk.size() / 2] * 1e3);
 }
