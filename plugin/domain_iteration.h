@@ -208,8 +208,9 @@ public:
     /// returned is left.
     ///
     /// With `defer` (a shadow ray) a piece that only the whole rectangle's
-    /// certificate or a search would settle is left for later (Hit::deferred):
-    /// a root found anywhere else on the ray answers first.
+    /// certificate or a search would settle, or one the ray starts from and
+    /// is not shown to leave, is left for later (Hit::deferred): a root found
+    /// anywhere else on the ray answers first.
     Hit intersect_piece(const PreparedRay &pr, const Piece &pc, const Box &box,
                         bool any_hit = false, bool defer = false) const {
         const RayD &ray = pr.ray;
@@ -247,6 +248,13 @@ public:
             at.last = m_s[pc.surface].eval(at.last_u, at.last_v);
             at.evaluated = true;
             if (nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
+        }
+        if (defer && pa <= pr.origin_zone) {
+            /* A shadow ray spawned from the piece and not shown to leave it:
+               into its concave side, where Newton finds the crossing it
+               leaves; a root farther on the walk answers first */
+            h.deferred = true;
+            return h;
         }
         Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, 2.0);
         if (any_hit && st.hit) return h;  // a root: the shadow ray is blocked, nearest or not
