@@ -219,7 +219,6 @@ public:
                                   pc.v1 >= S.v_max };
         for (int k = 0; k < 4 && pc.pole == NoPole; ++k)
             if (S.collapsed[k] && reaches[k]) pc.pole = (uint8_t) k;
-        
         SurfacePoint c = S.eval(pc.cu(), pc.cv());
         pc.pc = c.p;
         pc.fu = c.fu;

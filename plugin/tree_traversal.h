@@ -60,8 +60,9 @@ public:
         uint32_t best_piece = (uint32_t) -1;
         Settled settled;
         /* A shadow ray asks whether any root lies on it: the pieces only a
-           search would settle wait until the rest of the walk found none
-           (a ray spawned into a sphere meets its far side first) */
+           search would settle, and those it leaves into their concave side,
+           wait until the rest of the walk found none (a ray spawned into a
+           sphere meets its far side first) */
         int32_t deferred[Deferred];
         int n_deferred = 0;
         auto visit = [&](int32_t leaf, bool defer) {
@@ -95,6 +96,7 @@ public:
         return best;
     }
 
+    /// Pieces a shadow ray may leave for later (more are settled at once)
     static constexpr int Deferred = 16;
 
     /// The last few pieces a ray crosses only outside [0, maxt].
