@@ -60,6 +60,12 @@ struct Hit {
     bool deferred = false; ///< left for after the other pieces (a shadow ray's)
     uint32_t domain = 0;
     bool valid() const { return t < std::numeric_limits<double>::infinity(); }
+    /// The piece's answer, proved: its nearest root is this hit, or it has none.
+    Hit &answer() {
+        single = true;
+        settled = !valid();
+        return *this;
+    }
     /// A root at t, (u, v) as the iteration left them (unwrapped) on S.
     void set(double t_, double u_, double v_, const Surface &S) {
         t = t_;
@@ -271,27 +277,18 @@ public:
             at.evaluated = true;
             Hit none = h;  // a root Newton found elsewhere stays one
             if (nearest_by_tangent_plane(pr, pc, at, none, box_t)) {
-                h.single = true;
-                h.settled = !h.valid();
-                return h;
+                return h.answer();
             }
         }
 
         // The whole rectangle, from the enclosures the piece keeps: no formula evaluated
         if (st.root && in_rect(pc, st.u, st.v) && pc.twice_differentiable && one_to_one(pr, pc)) {
-            /* The ray crosses the rectangle at most once, and Newton found
-               that crossing: the piece's root, whichever domain's box holds it */
             VECSURF_COUNT(whole_at_most_one);
-            if (!st.hit && st.t >= 0.0 && st.t <= ray.maxt) h.set(st.t, st.u, st.v, m_s[pc.surface]);
-            h.single = true;
-            h.settled = !h.valid();
-            return h;
+            return take_crossing(h, st, pc, ray).answer();
         }
         if (pa <= pr.origin_zone && pc.twice_differentiable && departed(pr, pc, st, box_t)) {
             VECSURF_COUNT(departed);
-            h.single = true;
-            h.settled = !h.valid();
-            return h;
+            return h.answer();
         }
 
         if (defer) {
@@ -302,9 +299,7 @@ public:
         RectCertificate whole = certify_piece(pr, pc);
         if (whole.verdict == RectCertificate::NoRoot || whole.t_hi < pr.origin_zone || whole.t_lo > ray.maxt) {
             VECSURF_COUNT(excluded);
-            h.single = true;
-            h.settled = !h.valid();  // a root Newton found beyond the rectangle is still one
-            return h;
+            return h.answer();  // a root Newton found beyond the rectangle is still one
         }
         const bool single = whole.verdict != RectCertificate::Unknown;
 #if defined(VECSURF_COUNTERS)
@@ -312,23 +307,13 @@ public:
         else if (single) ++counters.whole_at_most_one;
         else ++counters.whole_unknown;
 #endif
-        h.single = single;
-        if (single && st.root && in_rect(pc, st.u, st.v)) {
-            /* The ray crosses the rectangle at most once, and Newton found
-               that crossing: the piece's root, whichever domain's box holds it */
-            if (st.t >= 0.0 && st.t <= ray.maxt && !st.hit) h.set(st.t, st.u, st.v, m_s[pc.surface]);
-            h.settled = !h.valid();
-            return h;
-        }
-        if (any_hit && st.hit) return h;
+        if (single && st.root && in_rect(pc, st.u, st.v)) return take_crossing(h, st, pc, ray).answer();
         if (whole.verdict == RectCertificate::Unique) {
             // Exactly one root, in K: the simplified Newton step contracts to it
             Hit r;
             const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
             if (polish(pr, pc, pc.cu(), pc.cv(), hu, hv, whole, everywhere, r) && r.t < h.t) h = r;
-            h.single = true;
-            h.settled = !h.valid();
-            return h;
+            return h.answer();
         }
 #if defined(VECSURF_COUNTERS)
         if (single) ++counters.search_regular;
@@ -339,9 +324,7 @@ public:
            a root), so that the piece is done with for this ray in every
            domain that holds it */
         search(pr, pc, everywhere, whole, h, any_hit);
-        h.single = true;
-        h.settled = !h.valid();
-        return h;
+        return h.answer();
     }
 
 private:
@@ -426,6 +409,14 @@ private:
 
     struct Range { double lo, hi; };
 
+    /// The ray crosses the piece's rectangle at most once, and Newton found
+    /// that crossing (st, in the rectangle): the piece's root, whichever
+    /// domain's box holds it, if it lies in [0, maxt].
+    Hit &take_crossing(Hit &h, const Outcome &st, const Piece &pc, const RayD &ray) const {
+        if (!st.hit && st.t >= 0.0 && st.t <= ray.maxt) h.set(st.t, st.u, st.v, m_s[pc.surface]);
+        return h;
+    }
+
     static bool in_rect(const Piece &pc, double u, double v) {
         return u >= pc.u0 && u <= pc.u1 && v >= pc.v0 && v <= pc.v1;
     }
@@ -463,8 +454,7 @@ private:
         if (!possible || t_hi < pr.origin_zone || t_lo > std::min(ray.maxt, h.t)) {
             VECSURF_COUNT(plane_settled);
             if (!possible || t_hi < pr.origin_zone) h = Hit();
-            h.single = true;
-            h.settled = !h.valid();
+            h.answer();
             return true;
         }
         // The root found, with nothing nearer (but within float resolution)
