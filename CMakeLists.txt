@@ -32,6 +32,7 @@ function(vecsurf_plugin name)
     INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
     BUILD_RPATH "${MI_DIR};${DR_DIR}")
   target_include_directories(${name} PRIVATE
+    "${CMAKE_CURRENT_SOURCE_DIR}/plugin"
     "${MI_DIR}/include" "${DR_DIR}/include" "${NB_INC}"
     "${NB_DIR}/ext/robin_map/include"
     # after the wheel's headers: supplies one header the wheel leaves out

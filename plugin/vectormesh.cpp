@@ -4,7 +4,7 @@
 #include <mitsuba/render/fwd.h>
 #include <mitsuba/render/mesh.h>
 
-#include "surface_properties.h"
+#include "surfaces/surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)
 

@@ -7,13 +7,13 @@
 #include <mitsuba/render/interaction.h>
 #include <mitsuba/render/shape.h>
 
-#include "area_sampling.h"
-#include "figure_interaction.h"
-#include "hit_encoding.h"
-#include "silhouette.h"
-#include "surface_bounds.h"
-#include "tree_cache.h"
-#include "surface_properties.h"
+#include "sampling/area_sampling.h"
+#include "trace/figure_interaction.h"
+#include "trace/hit_encoding.h"
+#include "sampling/silhouette.h"
+#include "tree/surface_bounds.h"
+#include "tree/tree_cache.h"
+#include "surfaces/surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)
 

@@ -1,5 +1,5 @@
 """The silhouettes a vectorsurface hands to Mitsuba's projective integrators
-(plugin/silhouette.h): Mitsuba's sphere tests 11 to 14 and 16 to 18
+(plugin/sampling/silhouette.h): Mitsuba's sphere tests 11 to 14 and 16 to 18
 (src/shapes/tests/test_sphere.py, v3.9.1) rewritten for a vector sphere, and the
 same quantities on a torus and on an open surface against closed forms.
 

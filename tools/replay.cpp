@@ -22,8 +22,8 @@
         valgrind --tool=callgrind --toggle-collect='*replay_kind*' build/vecsurf_replay torus 1
 */
 
-#include "tree_builder.h"
-#include "tree_traversal.h"
+#include "tree/tree_builder.h"
+#include "trace/tree_traversal.h"
 
 #include <algorithm>
 #include <chrono>

@@ -21,9 +21,9 @@
 
 #pragma once
 
-#include "classification_tree.h"
-#include "lanes.h"
-#include "root_certificate.h"
+#include "tree/classification_tree.h"
+#include "surfaces/lanes.h"
+#include "trace/root_certificate.h"
 
 namespace vecsurf {
 

@@ -13,7 +13,7 @@
 
 #pragma once
 
-#include "surface.h"
+#include "surfaces/surface.h"
 
 #include <algorithm>
 #include <cmath>

@@ -15,8 +15,8 @@
 
 #include <mitsuba/core/distr_1d.h>
 
-#include "figure_interaction.h"
-#include "surface.h"
+#include "trace/figure_interaction.h"
+#include "surfaces/surface.h"
 
 #include <vector>
 

@@ -8,8 +8,8 @@
 
 #pragma once
 
-#include "tree_builder.h"
-#include "tree_traversal.h"
+#include "tree/tree_builder.h"
+#include "trace/tree_traversal.h"
 
 #include <map>
 #include <memory>

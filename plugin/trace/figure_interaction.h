@@ -16,7 +16,7 @@
 #include <mitsuba/core/transform.h>
 #include <mitsuba/render/interaction.h>
 
-#include "surface.h"
+#include "surfaces/surface.h"
 
 NAMESPACE_BEGIN(mitsuba)
 

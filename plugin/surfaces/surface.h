@@ -10,10 +10,10 @@
 
 #pragma once
 
-#include "bezier.h"
-#include "expression.h"
-#include "interval.h"
-#include "lanes.h"
+#include "surfaces/bezier.h"
+#include "surfaces/expression.h"
+#include "surfaces/interval.h"
+#include "surfaces/lanes.h"
 
 #include <algorithm>
 #include <limits>

@@ -12,8 +12,8 @@
 
 #pragma once
 
-#include "classification_tree.h"
-#include "surface.h"
+#include "tree/classification_tree.h"
+#include "surfaces/surface.h"
 
 #include <algorithm>
 #include <cmath>

@@ -10,7 +10,7 @@
 #include <mitsuba/core/logger.h>
 #include <mitsuba/core/properties.h>
 
-#include "surface.h"
+#include "surfaces/surface.h"
 
 #include <array>
 #include <map>

@@ -43,10 +43,10 @@
 #include <mitsuba/core/warp.h>
 #include <mitsuba/render/shape.h>
 
-#include "area_sampling.h"
-#include "figure_interaction.h"
-#include "silhouette_curves.h"
-#include "surface.h"
+#include "sampling/area_sampling.h"
+#include "trace/figure_interaction.h"
+#include "sampling/silhouette_curves.h"
+#include "surfaces/surface.h"
 
 #include <algorithm>
 #include <cmath>

@@ -10,8 +10,8 @@
 
 #pragma once
 
-#include "extremum_octree.h"
-#include "root_certificate.h"
+#include "tree/extremum_octree.h"
+#include "trace/root_certificate.h"
 
 namespace vecsurf {
 

@@ -32,8 +32,8 @@
 
 #pragma once
 
-#include "interval.h"
-#include "surface.h"
+#include "surfaces/interval.h"
+#include "surfaces/surface.h"
 
 #include <cmath>
 

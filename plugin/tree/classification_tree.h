@@ -12,7 +12,7 @@
 
 #pragma once
 
-#include "surface.h"
+#include "surfaces/surface.h"
 
 #include <stdexcept>
 #include <vector>

@@ -16,8 +16,8 @@
 
 #pragma once
 
-#include "neighbour_inclusion.h"
-#include "pieces.h"
+#include "tree/neighbour_inclusion.h"
+#include "tree/pieces.h"
 
 #include <chrono>
 

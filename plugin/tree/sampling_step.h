@@ -9,8 +9,8 @@
 
 #pragma once
 
-#include "classification_tree.h"
-#include "parallel.h"
+#include "tree/classification_tree.h"
+#include "tree/parallel.h"
 
 #include <atomic>
 #include <sstream>

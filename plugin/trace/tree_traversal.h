@@ -17,7 +17,7 @@
 
 #pragma once
 
-#include "domain_iteration.h"
+#include "trace/domain_iteration.h"
 
 #include <drjit/packet.h>
 

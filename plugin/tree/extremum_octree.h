@@ -8,7 +8,7 @@
 
 #pragma once
 
-#include "sampling_step.h"
+#include "tree/sampling_step.h"
 
 #include <mutex>
 #include <numeric>

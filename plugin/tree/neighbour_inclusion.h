@@ -8,7 +8,7 @@
 
 #pragma once
 
-#include "classification_tree.h"
+#include "tree/classification_tree.h"
 
 #include <algorithm>
 
