@@ -73,6 +73,11 @@ public:
 
     VectorMesh(const Properties &props) : Base(props) {
         Figure fig = read_figure(props, "vectormesh");
+        if (fig.is_part())
+            Throw("vectormesh: parameter 'filename': \"%s\" is a CAD part, whose faces are "
+                  "trimmed; vectormesh tessellates whole parameter rectangles only. Render it "
+                  "with vectorsurface, or mesh the STEP file with Open CASCADE "
+                  "(vecsurf.cad_parts.reference_mesh)", fig.filename);
         for (auto &s : fig.surfaces) {
             set_to_world(s, m_to_world.scalar());
             s.detect_edges();

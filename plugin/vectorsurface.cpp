@@ -6,6 +6,7 @@
 #include <mitsuba/render/fwd.h>
 #include <mitsuba/render/interaction.h>
 #include <mitsuba/render/shape.h>
+#include <mitsuba/render/srgb.h>
 
 #include "sampling/area_sampling.h"
 #include "trace/figure_interaction.h"
@@ -65,6 +66,11 @@ where it cannot decide), so that the hit is the nearest root on any C^1 surface
      degrees "m n" and (m+1)(n+1) lines "x y z", row by row, a row running along u).
      Each patch is a surface on [0, 1]^2 with exact Bernstein derivatives; Newell's
      teapot (``scenes/teapot.bpt``) has outward normals in this reading.
+     Or a CAD part (a file beginning ``vecsurf-part``, written by ``python -m vecsurf
+     import part.step``; docs/cad.md): trimmed faces, each expressions in the face's
+     (u, v) or rational Bezier patches, whose hits count only inside the face's trim
+     loops or within its tolerance of them. The face colours of the STEP file are the
+     shape attribute ``face_color`` (Mitsuba's ``mesh_attribute`` texture reads it).
 
  * - (any other name)
    - |float|
@@ -237,6 +243,33 @@ private:
     /// What F depends on besides (u, v), as the interaction reads it.
     Theta theta() const { return { m_to_world.value(), m_constants }; }
 
+    /// Per surface of a part: its face's colour (linear RGB; a face without
+    /// one is light grey) and the colour's spectral upsampling coefficients.
+    static constexpr float NoColor = 0.8f;
+    void upload_face_colors() {
+        if (!m_figure.is_part()) return;
+        std::vector<ScalarFloat> rgb, coeff;
+        for (const auto &s : m_figure.surfaces) {
+            int32_t c = m_figure.faces[s.face].color;
+            ScalarColor3f v(NoColor);
+            if (c >= 0)
+                for (int a = 0; a < 3; ++a) v[a] = (ScalarFloat) m_figure.colors[c][a];
+            dr::Array<float, 3> k = is_spectral_v<Spectrum> ? srgb_model_fetch(Color<float, 3>(v))
+                                                               : dr::Array<float, 3>(0.f);
+            for (int a = 0; a < 3; ++a) { rgb.push_back(v[a]); coeff.push_back((ScalarFloat) k[a]); }
+        }
+        m_face_rgb = dr::load<DynamicBuffer<Float>>(rgb.data(), rgb.size());
+        m_face_coeff = dr::load<DynamicBuffer<Float>>(coeff.data(), coeff.size());
+    }
+    Color3f face_values(const DynamicBuffer<Float> &buf, const SurfaceInteraction3f &si, Mask active) const {
+        UInt32 k = dr::minimum(UInt32(si.prim_index), (uint32_t) (surface_count() - 1)) * 3u;
+        return { dr::gather<Float>(buf, k, active), dr::gather<Float>(buf, k + 1u, active),
+                 dr::gather<Float>(buf, k + 2u, active) };
+    }
+    Color3f face_color(const SurfaceInteraction3f &si, Mask active) const {
+        return face_values(m_face_rgb, si, active);
+    }
+
 public:
 
     VectorSurface(const Properties &props) : Base(props) {
@@ -348,6 +381,7 @@ public:
         m_interaction.upload(surfaces);
         m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
         m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);
+        upload_face_colors();
         m_discontinuity_types = m_silhouettes.types();
         m_shape_type = m_silhouettes.projection_type();
         m_built_to_world = m_to_world.scalar();
@@ -507,6 +541,44 @@ public:
     Float surface_area() const override { return Float((ScalarFloat) m_surface_area); }
 
     bool has_flipped_normals() const override { return m_options.flip_normals; }
+
+    // =============================================================
+    //! @{ \name Attributes: a CAD part's face colours
+    // =============================================================
+
+    /// "face_color": the colour the STEP file gives the hit's face (the
+    /// `mesh_attribute` texture reads it, docs/cad.md).
+    static constexpr std::string_view FaceColor = "face_color";
+
+    Mask has_attribute(std::string_view name, Mask active) const override {
+        if (name == FaceColor && m_figure.is_part()) return true;
+        return Base::has_attribute(name, active);
+    }
+
+    UnpolarizedSpectrum eval_attribute(std::string_view name, const SurfaceInteraction3f &si,
+                                       Mask active) const override {
+        if (name != FaceColor || !m_figure.is_part()) return Base::eval_attribute(name, si, active);
+        if constexpr (is_monochromatic_v<Spectrum>) {
+            return luminance(face_color(si, active));
+        } else if constexpr (is_rgb_v<Spectrum>) {
+            return face_color(si, active);
+        } else {
+            Color3f coeff = face_values(m_face_coeff, si, active);
+            return srgb_model_eval<UnpolarizedSpectrum>(coeff, si.wavelengths);
+        }
+    }
+
+    Float eval_attribute_1(std::string_view name, const SurfaceInteraction3f &si,
+                           Mask active) const override {
+        if (name != FaceColor || !m_figure.is_part()) return Base::eval_attribute_1(name, si, active);
+        return luminance(face_color(si, active));
+    }
+
+    Color3f eval_attribute_3(std::string_view name, const SurfaceInteraction3f &si,
+                             Mask active) const override {
+        if (name != FaceColor || !m_figure.is_part()) return Base::eval_attribute_3(name, si, active);
+        return face_color(si, active);
+    }
 
     //! @}
     // =============================================================
@@ -728,6 +800,21 @@ public:
     std::string figure_string() const {
         std::ostringstream oss;
         const auto &S = m_figure.surfaces;
+        if (m_figure.is_part()) {
+            std::map<std::string, size_t> types;
+            size_t patches = 0;
+            for (const auto &f : m_figure.faces) ++types[f.type];
+            for (const auto &s : S) patches += s.is_patch;
+            oss << "  filename = \"" << m_figure.filename << "\"," << std::endl
+                << "  faces = " << m_figure.faces.size() << " (";
+            bool first = true;
+            for (const auto &[t, n] : types) { oss << (first ? "" : ", ") << n << " " << t; first = false; }
+            oss << ")," << std::endl
+                << "  surfaces = " << S.size() << " (" << patches << " rational Bezier patches, "
+                << S.size() - patches << " expressions)," << std::endl
+                << "  colors = " << m_figure.colors.size() << "," << std::endl;
+            return oss.str();
+        }
         if (m_interaction.is_patches()) {
             oss << "  filename = \"" << m_figure.filename << "\"," << std::endl
                 << "  surfaces = " << S.size() << " Bezier patches (degree "
@@ -794,12 +881,14 @@ public:
             << "  area_sampling = "
             << (!this->is_emitter() ? std::string("none (not an emitter)")
                                     : "table of " + std::to_string(m_area_sampler.size()) +
-                                           " parameter cells")
+                                           (m_area_cells.trimmed ? " pieces of trimmed parameter cells"
+                                                                 : " parameter cells"))
             << "," << std::endl
-            << "  silhouettes = interior"
-            << (m_silhouettes.piece_count()
+            << "  silhouettes = "
+            << (m_silhouettes.trimmed() ? std::string("none (not yet for trimmed faces)")
+                                        : "interior" + (m_silhouettes.piece_count()
                     ? ", perimeter (" + std::to_string(m_silhouettes.piece_count()) + " edge pieces)"
-                    : std::string())
+                    : std::string()))
             << "," << std::endl
 #if defined(VECSURF_COUNTERS)
             << "  counters = packets " << vecsurf::counters.packets << " lanes "
@@ -918,6 +1007,7 @@ private:
     vecsurf::Vec3 m_offset;
     std::unique_ptr<vecsurf::HitEncoding> m_encoding;
     double m_surface_area = 0;
+    DynamicBuffer<Float> m_face_rgb, m_face_coeff;  ///< a part's face colours, per surface
     vecsurf::AreaCells m_area_cells;
     AreaSampler<Float, Spectrum> m_area_sampler;  ///< the parameter cells by area
     Silhouettes m_silhouettes;  ///< what the projective integrators sample

@@ -80,7 +80,12 @@ public:
             return vecsurf::edge_point(S, e, (double) (i + end) / P);
         };
         std::vector<double> length(P);
-        for (size_t k = 0; k < surfaces.size(); ++k) {
+        // A CAD part's silhouettes are not handed out yet (docs/cad.md): its
+        // perimeter is the trims', and interior points would need the inverse
+        // of the trimmed area table
+        m_trimmed = false;
+        for (const auto &S : surfaces) m_trimmed |= (bool) S.trim;
+        for (size_t k = 0; k < surfaces.size() && !m_trimmed; ++k) {
             const vecsurf::Surface &S = surfaces[k];
             flags[k] = (S.wrap_u ? WrapU : 0u) | (S.wrap_v ? WrapV : 0u);
             for (int e = 0; e < 4; ++e) {
@@ -107,6 +112,7 @@ public:
 
     /// Mitsuba's DiscontinuityFlags of the figure.
     uint32_t types() const {
+        if (m_trimmed) return 0u;
         return (uint32_t) DiscontinuityFlags::InteriorType |
                (m_pieces.size() ? (uint32_t) DiscontinuityFlags::PerimeterType : 0u);
     }
@@ -124,6 +130,7 @@ public:
     }
 
     size_t piece_count() const { return m_pieces.size(); }
+    bool trimmed() const { return m_trimmed; }
 
     /// A boundary segment for a point of [0, 1]^3 (sample_silhouette).
     SilhouetteSample3f sample(const Point3f &sample, uint32_t flags, const Theta &theta,
@@ -526,6 +533,7 @@ private:
         return { s, active && best < dr::Infinity<Float> };
     }
 
+    bool m_trimmed = false;
     const std::vector<vecsurf::Surface> *m_surfaces = nullptr;
     const Interaction *m_interaction = nullptr;
     const AreaSampler<Float, Spectrum> *m_area = nullptr;

@@ -1,8 +1,13 @@
 /*
-    bezier.h -- tensor-product Bézier patches: Bernstein evaluation with exact
-    first and second derivatives, and the BPT text layout they come in.
+    bezier.h -- tensor-product Bézier patches, polynomial and rational:
+    Bernstein evaluation with exact first and second derivatives, and the BPT
+    text layout polynomial ones come in.
 
-    F(u, v) = sum_i sum_j P_ij B_i^m(u) B_j^n(v),  u, v in [0, 1].
+    F(u, v) = sum_i sum_j P_ij B_i^m(u) B_j^n(v),  u, v in [0, 1], or, with
+    weights w_ij > 0 (the faces of a CAD part, docs/cad.md),
+    F(u, v) = sum w_ij P_ij B_i^m B_j^n / sum w_ij B_i^m B_j^n.
+    A rational patch keeps homogeneous control points (w P, w): subdivision
+    and degree elevation are the polynomial ones in four coordinates.
     A BPT file lists P_ij row by row, a row running along u:
 
         <number of patches>
@@ -29,9 +34,13 @@ constexpr int MaxBezierDegree = 15;
 
 struct BezierPatch {
     int deg_u = 0, deg_v = 0;
-    std::vector<double> control;  ///< x, y, z of P_ij at 3 ((deg_v + 1) i + j), i along u
+    bool rational = false;
+    /// P_ij at dim() ((deg_v + 1) i + j), i along u: x, y, z, or for a
+    /// rational patch w x, w y, w z, w
+    std::vector<double> control;
 
     size_t points() const { return (size_t) (deg_u + 1) * (deg_v + 1); }
+    int dim() const { return rational ? 4 : 3; }
 };
 
 /// B_i^n(t) and its first (with Order 2: second) derivatives, i = 0..n
@@ -75,31 +84,31 @@ void bernstein(int n_, const T &t, T *b, T *d1, T *d2) {
  * per-lane value gathered by the caller); `out` are Jet-like: v, du, dv
  * (uu, uv, vv).
  */
-template <int Order, int NU, int NV, typename T, typename Jet, typename Control>
-void evaluate_bezier_n(int deg_u_, int deg_v_, const Control &P, const T &u, const T &v, Jet out[3]) {
+template <int Order, int NU, int NV, int Dim = 3, typename T, typename Jet, typename Control>
+void evaluate_bezier_n(int deg_u_, int deg_v_, const Control &P, const T &u, const T &v, Jet out[Dim]) {
     const int deg_u = NU > 0 ? NU : deg_u_, deg_v = NV > 0 ? NV : deg_v_;
     T bu[MaxBezierDegree + 1], du[MaxBezierDegree + 1], duu[MaxBezierDegree + 1];
     T bv[MaxBezierDegree + 1], dv[MaxBezierDegree + 1], dvv[MaxBezierDegree + 1];
     bernstein<Order, NU>(deg_u, u, bu, du, duu);
     bernstein<Order, NV>(deg_v, v, bv, dv, dvv);
-    for (int a = 0; a < 3; ++a) {
+    for (int a = 0; a < Dim; ++a) {
         out[a].v = out[a].du = out[a].dv = T(0.0);
         if constexpr (Order == 2) out[a].uu = out[a].uv = out[a].vv = T(0.0);
     }
     for (int i = 0; i <= deg_u; ++i) {
         // Contract along v first: one row's point and its v-derivatives
-        T r[3], rv[3], rvv[3];
-        for (int a = 0; a < 3; ++a) r[a] = rv[a] = rvv[a] = T(0.0);
+        T r[Dim], rv[Dim], rvv[Dim];
+        for (int a = 0; a < Dim; ++a) r[a] = rv[a] = rvv[a] = T(0.0);
         for (int j = 0; j <= deg_v; ++j) {
             int k = i * (deg_v + 1) + j;
-            for (int a = 0; a < 3; ++a) {
+            for (int a = 0; a < Dim; ++a) {
                 T p = T(P(k, a));
                 r[a] = r[a] + bv[j] * p;
                 rv[a] = rv[a] + dv[j] * p;
                 if constexpr (Order == 2) rvv[a] = rvv[a] + dvv[j] * p;
             }
         }
-        for (int a = 0; a < 3; ++a) {
+        for (int a = 0; a < Dim; ++a) {
             out[a].v = out[a].v + bu[i] * r[a];
             out[a].du = out[a].du + du[i] * r[a];
             out[a].dv = out[a].dv + bu[i] * rv[a];
@@ -112,12 +121,47 @@ void evaluate_bezier_n(int deg_u_, int deg_v_, const Control &P, const T &u, con
     }
 }
 
-template <int Order, typename T, typename Jet, typename Control>
-void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T &v, Jet out[3]) {
+template <int Order, int Dim = 3, typename T, typename Jet, typename Control>
+void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T &v, Jet out[Dim]) {
     if (deg_u == 3 && deg_v == 3)  // the bicubic patches of most files, unrolled
-        evaluate_bezier_n<Order, 3, 3>(deg_u, deg_v, P, u, v, out);
+        evaluate_bezier_n<Order, 3, 3, Dim>(deg_u, deg_v, P, u, v, out);
     else
-        evaluate_bezier_n<Order, 0, 0>(deg_u, deg_v, P, u, v, out);
+        evaluate_bezier_n<Order, 0, 0, Dim>(deg_u, deg_v, P, u, v, out);
+}
+
+/// F = N / W and its derivatives from the homogeneous sums h = (N, W) (the
+/// quotient rule: F_u = (N_u - F W_u) / W, F_uu = (N_uu - 2 F_u W_u - F W_uu) / W, ...).
+template <int Order, typename T, typename Jet>
+void project_homogeneous(const Jet h[4], Jet out[3]) {
+    const Jet &W = h[3];
+    T r = T(1.0) / W.v;
+    for (int a = 0; a < 3; ++a) {
+        const Jet &N = h[a];
+        Jet &F = out[a];
+        F.v = N.v * r;
+        F.du = (N.du - F.v * W.du) * r;
+        F.dv = (N.dv - F.v * W.dv) * r;
+        if constexpr (Order == 2) {
+            F.uu = (N.uu - T(2.0) * F.du * W.du - F.v * W.uu) * r;
+            F.uv = (N.uv - F.du * W.dv - F.dv * W.du - F.v * W.uv) * r;
+            F.vv = (N.vv - T(2.0) * F.dv * W.dv - F.v * W.vv) * r;
+        }
+    }
+}
+
+/// F, F_u, F_v (Order 2: and F_uu, F_uv, F_vv) of a polynomial or rational
+/// patch; `P(k, a)` reads coordinate a of control point k as the patch stores
+/// it (homogeneous when rational).
+template <int Order, typename T, typename Jet, typename Control>
+void evaluate_patch(int deg_u, int deg_v, bool rational, const Control &P, const T &u, const T &v,
+                    Jet out[3]) {
+    if (!rational) {
+        evaluate_bezier<Order, 3>(deg_u, deg_v, P, u, v, out);
+        return;
+    }
+    Jet h[4];
+    evaluate_bezier<Order, 4>(deg_u, deg_v, P, u, v, h);
+    project_homogeneous<Order, T>(h, out);
 }
 
 /// The control points of the part [a, b] of a Bezier curve of degree n
@@ -139,17 +183,17 @@ inline void bezier_segment(int n, const double *c, int stride, double a, double 
 }
 
 /// The control net of the part [u0, u1] x [v0, v1] of a patch (object
-/// space, laid out as BezierPatch::control): its points' hull holds F there,
-/// and their differences hold F_u and F_v.
+/// space, laid out as BezierPatch::control, homogeneous when rational): its
+/// points' hull holds F there, and their differences hold F_u and F_v.
 inline std::vector<double> bezier_subpatch(const BezierPatch &p, double u0, double u1, double v0,
                                            double v1) {
-    const int m = p.deg_u, n = p.deg_v, row = 3 * (n + 1);
+    const int m = p.deg_u, n = p.deg_v, D = p.dim(), row = D * (n + 1);
     std::vector<double> q(p.control);
     std::vector<double> tmp(q.size());
     for (int j = 0; j <= n; ++j)      // along u: points i = 0..m of column j
-        for (int a = 0; a < 3; ++a) bezier_segment(m, q.data() + 3 * j + a, row, u0, u1, tmp.data() + 3 * j + a);
+        for (int a = 0; a < D; ++a) bezier_segment(m, q.data() + D * j + a, row, u0, u1, tmp.data() + D * j + a);
     for (int i = 0; i <= m; ++i)      // along v: points j = 0..n of row i
-        for (int a = 0; a < 3; ++a) bezier_segment(n, tmp.data() + i * row + a, 3, v0, v1, q.data() + i * row + a);
+        for (int a = 0; a < D; ++a) bezier_segment(n, tmp.data() + i * row + a, D, v0, v1, q.data() + i * row + a);
     return q;
 }
 
@@ -159,17 +203,19 @@ inline BezierPatch elevate(const BezierPatch &p, int m, int n) {
     BezierPatch q = p;
     auto raise = [](const BezierPatch &a, bool along_u) {
         BezierPatch b;
+        const int D = a.dim();
+        b.rational = a.rational;
         b.deg_u = a.deg_u + (along_u ? 1 : 0);
         b.deg_v = a.deg_v + (along_u ? 0 : 1);
-        b.control.assign(3 * b.points(), 0.0);
+        b.control.assign(D * b.points(), 0.0);
         int d = along_u ? a.deg_u + 1 : a.deg_v + 1;  // the new degree
         for (int i = 0; i <= b.deg_u; ++i)
             for (int j = 0; j <= b.deg_v; ++j) {
                 int r = along_u ? i : j;
                 double w = (double) r / d;
-                for (int c = 0; c < 3; ++c) {
+                for (int c = 0; c < D; ++c) {
                     auto P = [&](int ii, int jj) {
-                        return a.control[3 * (ii * (a.deg_v + 1) + jj) + c];
+                        return a.control[D * (ii * (a.deg_v + 1) + jj) + c];
                     };
                     double lo = 0, hi = 0;
                     if (along_u) {
@@ -179,7 +225,7 @@ inline BezierPatch elevate(const BezierPatch &p, int m, int n) {
                         if (j > 0) lo = P(i, j - 1);
                         if (j < d) hi = P(i, j);
                     }
-                    b.control[3 * (i * (b.deg_v + 1) + j) + c] = w * lo + (1 - w) * hi;
+                    b.control[D * (i * (b.deg_v + 1) + j) + c] = w * lo + (1 - w) * hi;
                 }
             }
         return b;

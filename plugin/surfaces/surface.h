@@ -14,9 +14,11 @@
 #include "surfaces/expression.h"
 #include "surfaces/interval.h"
 #include "surfaces/lanes.h"
+#include "surfaces/trims.h"
 
 #include <algorithm>
 #include <limits>
+#include <memory>
 #include <vector>
 
 namespace vecsurf {
@@ -116,10 +118,12 @@ struct SurfacePoint2 : SurfacePoint {
     Vec3 fuu, fuv, fvv;
 };
 
-/// Control point k's coordinate a, as evaluate_bezier reads it.
+/// Control point k's coordinate a, as evaluate_patch reads it (dim 3, or 4
+/// homogeneous coordinates for a rational patch).
 struct ControlPoints {
     const double *c;
-    double operator()(int k, int a) const { return c[3 * k + a]; }
+    int dim;
+    double operator()(int k, int a) const { return c[dim * k + a]; }
 };
 
 struct Surface {
@@ -139,6 +143,34 @@ struct Surface {
     bool collapsed[4] = { false, false, false, false };
     double sweep[4] = { 0, 0, 0, 0 };
     enum Edge { UMin = 0, UMax = 1, VMin = 2, VMax = 3 };
+
+    /// A face of a CAD part (docs/cad.md): the region of the face's
+    /// parameters that counts (none: the whole rectangle), and where this
+    /// surface's (u, v) lie in them: (face_u0 + face_su u, face_v0 + face_sv v)
+    std::shared_ptr<const Trim> trim;
+    double face_u0 = 0, face_su = 1, face_v0 = 0, face_sv = 1;
+    uint32_t face = 0;       ///< the part's face this surface belongs to
+    double trim_scale = 1;   ///< world units per part unit (the tolerance is in part units)
+
+    /// Does the point (u, v) count, F_u, F_v (world space) being those there?
+    bool in_trim(double u, double v, const Vec3 &fu, const Vec3 &fv) const {
+        if (!trim) return true;
+        Vec3 gu = fu * (1.0 / face_su), gv = fv * (1.0 / face_sv);
+        return trim->accepts(face_u0 + face_su * u, face_v0 + face_sv * v, dot(gu, gu), dot(gu, gv),
+                             dot(gv, gv), trim->tolerance * trim_scale);
+    }
+    bool in_trim(double u, double v) const {
+        if (!trim) return true;
+        SurfacePoint p = eval(u, v);
+        return in_trim(u, v, p.fu, p.fv);
+    }
+    /// [u0, u1] x [v0, v1] of this surface against the face's region.
+    Trim::Class trim_class(double u0, double u1, double v0, double v1) const {
+        if (!trim) return Trim::Inside;
+        double a = face_u0 + face_su * u0, b = face_u0 + face_su * u1,
+               c = face_v0 + face_sv * v0, d = face_v0 + face_sv * v1;
+        return trim->classify(std::min(a, b), std::max(a, b), std::min(c, d), std::max(c, d));
+    }
 
     using ScalarJet = Jet<double, 1, ScalarMath>;
     using ScalarJet2 = Jet<double, 2, ScalarMath>;
@@ -164,7 +196,8 @@ struct Surface {
     template <typename T, typename M>
     void eval_object(const T &u, const T &v, Jet<T, 1, M> *regs, Jet<T, 1, M> out[3]) const {
         if (is_patch)
-            evaluate_bezier<1>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
+            evaluate_patch<1, T>(patch.deg_u, patch.deg_v, patch.rational,
+                                 ControlPoints{ patch.control.data(), patch.dim() }, u, v, out);
         else
             evaluate<1, M>(program, wrap(u, wrap_u, u_min, u_max), wrap(v, wrap_v, v_min, v_max),
                            regs, out);
@@ -300,6 +333,7 @@ struct Surface {
     /// A patch's second derivatives over a part: hulls of the second
     /// differences of the part's control net.
     RectBounds2 bound2_patch(const Interval &u, const Interval &v) const {
+        if (patch.rational) return bound2_rational(u, v);
         const int m = patch.deg_u, n = patch.deg_v, row = 3 * (n + 1);
         std::vector<double> q = bezier_subpatch(patch, u.lo, u.hi, v.lo, v.hi);
         const double wu = std::max(u.hi - u.lo, 1e-300), wv = std::max(v.hi - v.lo, 1e-300);
@@ -335,6 +369,7 @@ struct Surface {
     /// A patch over [u] x [v]: the hulls of the part's control net and of its
     /// differences (tighter than intervals through the Bernstein basis).
     RectBounds bound_patch(const Interval &u, const Interval &v) const {
+        if (patch.rational) return bound_rational(u, v);
         const int m = patch.deg_u, n = patch.deg_v, row = 3 * (n + 1);
         std::vector<double> q = bezier_subpatch(patch, u.lo, u.hi, v.lo, v.hi);
         Interval p[3], fu[3], fv[3];
@@ -368,6 +403,106 @@ struct Surface {
             }
         }
         return r;
+    }
+
+    /// A rational patch over a part, from the part's homogeneous net (N, W):
+    /// F lies in the hull of the projected points N / W (the weights are
+    /// positive), N's and W's derivatives in the hulls of the net's
+    /// differences (and second differences), and the quotient rule bounds
+    /// F_u = (N_u - F W_u) / W, F_uu = (N_uu - 2 F_u W_u - F W_uu) / W, ...
+    /// in interval arithmetic.
+    struct RationalNet {
+        Interval F[3], N1[2][4], N2[3][4], W;  ///< N1: d/du, d/dv; N2: uu, uv, vv
+        bool ok = true;
+    };
+    RationalNet rational_net(const Interval &u, const Interval &v, bool second) const {
+        const int m = patch.deg_u, n = patch.deg_v, D = 4, row = D * (n + 1);
+        std::vector<double> q = bezier_subpatch(patch, u.lo, u.hi, v.lo, v.hi);
+        const double wu = std::max(u.hi - u.lo, 1e-300), wv = std::max(v.hi - v.lo, 1e-300);
+        const double su = m / wu, sv = n / wv, suu = m * (m - 1) / (wu * wu),
+                     suv = m * n / (wu * wv), svv = n * (n - 1) / (wv * wv);
+        RationalNet r;
+        auto add = [](Interval &h, double x, bool &f) { h = f ? Interval(x) : hull(h, Interval(x)); f = false; };
+        auto Q = [&](int i, int j, int a) { return q[i * row + D * j + a]; };
+        double mag = 0, wmag = 0;
+        bool first_w = true, first_f[3] = { true, true, true };
+        for (int i = 0; i <= m; ++i)
+            for (int j = 0; j <= n; ++j) {
+                double w = Q(i, j, 3);
+                if (!(w > 0)) r.ok = false;
+                add(r.W, w, first_w);
+                wmag = std::max(wmag, std::abs(w));
+                for (int a = 0; a < 3; ++a) {
+                    add(r.F[a], Q(i, j, a) / w, first_f[a]);
+                    mag = std::max(mag, std::abs(Q(i, j, a)));
+                }
+            }
+        for (int a = 0; a < 4; ++a) {
+            bool f[5] = { true, true, true, true, true };
+            for (int i = 0; i <= m; ++i)
+                for (int j = 0; j <= n; ++j) {
+                    if (i < m) add(r.N1[0][a], (Q(i + 1, j, a) - Q(i, j, a)) * su, f[0]);
+                    if (j < n) add(r.N1[1][a], (Q(i, j + 1, a) - Q(i, j, a)) * sv, f[1]);
+                    if (!second) continue;
+                    if (i + 2 <= m) add(r.N2[0][a], (Q(i + 2, j, a) - 2 * Q(i + 1, j, a) + Q(i, j, a)) * suu, f[2]);
+                    if (i < m && j < n)
+                        add(r.N2[1][a], (Q(i + 1, j + 1, a) - Q(i + 1, j, a) - Q(i, j + 1, a) + Q(i, j, a)) * suv, f[3]);
+                    if (j + 2 <= n) add(r.N2[2][a], (Q(i, j + 2, a) - 2 * Q(i, j + 1, a) + Q(i, j, a)) * svv, f[4]);
+                }
+            if (f[0]) r.N1[0][a] = Interval(0.0);
+            if (f[1]) r.N1[1][a] = Interval(0.0);
+            for (int k = 0; k < 3; ++k)
+                if (second && f[2 + k]) r.N2[k][a] = Interval(0.0);
+        }
+        // The subdivision's and the projection's roundings: far below this
+        const double e = 1e-12 * (mag + wmag) + 1e-300;
+        auto grow = [](Interval &x, double g) { x = Interval(x.lo - g, x.hi + g); };
+        double fmag = 0;
+        for (int a = 0; a < 3; ++a) fmag = std::max(fmag, r.F[a].mag());
+        for (int a = 0; a < 3; ++a) grow(r.F[a], 1e-12 * fmag + 1e-300);
+        grow(r.W, e);
+        for (int a = 0; a < 4; ++a) {
+            grow(r.N1[0][a], 2 * e * su); grow(r.N1[1][a], 2 * e * sv);
+            if (second) { grow(r.N2[0][a], 4 * e * suu); grow(r.N2[1][a], 4 * e * suv); grow(r.N2[2][a], 4 * e * svv); }
+        }
+        return r;
+    }
+
+    RectBounds bound_rational(const Interval &u, const Interval &v) const {
+        RationalNet r = rational_net(u, v, false);
+        Interval p[3], fu[3], fv[3];
+        for (int a = 0; a < 3; ++a) {
+            p[a] = r.F[a];
+            fu[a] = (r.N1[0][a] - r.F[a] * r.N1[0][3]) / r.W;
+            fv[a] = (r.N1[1][a] - r.F[a] * r.N1[1][3]) / r.W;
+            if (!r.ok) p[a] = fu[a] = fv[a] = Interval::entire();
+        }
+        RectBounds b;
+        for (int i = 0; i < 3; ++i) {
+            const double *M = to_world[i];
+            b.p[i] = Interval(M[3]);
+            b.fu[i] = b.fv[i] = Interval(0.0);
+            for (int a = 0; a < 3; ++a) {
+                b.p[i] += p[a] * M[a];
+                b.fu[i] += fu[a] * M[a];
+                b.fv[i] += fv[a] * M[a];
+            }
+        }
+        return b;
+    }
+
+    RectBounds2 bound2_rational(const Interval &u, const Interval &v) const {
+        RationalNet r = rational_net(u, v, true);
+        Interval uu[3], uv[3], vv[3];
+        for (int a = 0; a < 3; ++a) {
+            Interval fu = (r.N1[0][a] - r.F[a] * r.N1[0][3]) / r.W,
+                     fv = (r.N1[1][a] - r.F[a] * r.N1[1][3]) / r.W;
+            uu[a] = (r.N2[0][a] - 2.0 * fu * r.N1[0][3] - r.F[a] * r.N2[0][3]) / r.W;
+            uv[a] = (r.N2[1][a] - fu * r.N1[1][3] - fv * r.N1[0][3] - r.F[a] * r.N2[1][3]) / r.W;
+            vv[a] = (r.N2[2][a] - 2.0 * fv * r.N1[1][3] - r.F[a] * r.N2[2][3]) / r.W;
+            if (!r.ok) uu[a] = uv[a] = vv[a] = Interval::entire();
+        }
+        return to_world2(uu, uv, vv);
     }
 
     /// Rows of constant u: begin_row(u) once, then eval_in_row(v) for each v
@@ -499,7 +634,8 @@ struct Surface {
             regs.resize(program.size());
         ScalarJet2 out[3];
         if (is_patch)
-            evaluate_bezier<2>(patch.deg_u, patch.deg_v, ControlPoints{ patch.control.data() }, u, v, out);
+            evaluate_patch<2, double>(patch.deg_u, patch.deg_v, patch.rational,
+                                      ControlPoints{ patch.control.data(), patch.dim() }, u, v, out);
         else
             evaluate<2, ScalarMath>(program, wrap_u_value(u), wrap_v_value(v), regs.data(), out);
         SurfacePoint2 s;

@@ -10,6 +10,7 @@
 #include <mitsuba/core/logger.h>
 #include <mitsuba/core/properties.h>
 
+#include "surfaces/part_file.h"
 #include "surfaces/surface.h"
 
 #include <array>
@@ -51,7 +52,11 @@ inline bool vecsurf_reserved(std::string_view name) {
 struct Figure {
     std::vector<vecsurf::Surface> surfaces;
     std::vector<std::array<std::string, 3>> expr;  ///< x, y, z of each expression surface
-    std::string filename;                           ///< the patch file, if any
+    std::string filename;                           ///< the patch or part file, if any
+    /// A CAD part's faces and colours (docs/cad.md); empty otherwise
+    std::vector<vecsurf::PartFace> faces;
+    std::vector<std::array<double, 3>> colors;
+    bool is_part() const { return !faces.empty(); }
     /// The named constants, shared by all surfaces: every program's parameters
     std::vector<std::string> constant_names;
 
@@ -137,7 +142,7 @@ inline Figure read_figure(const Properties &props, const char *ClassName) {
     if (props.has_property("filename")) {
         for (const char *const *p = surface_parameter_names(); *p; ++p)
             if (props.has_property(*p))
-                Throw("%s: give either 'filename' (Bezier patches) or the expressions x, y, "
+                Throw("%s: give either 'filename' (Bezier patches or a CAD part) or the expressions x, y, "
                       "z, not both ('%s' is set)", ClassName, *p);
         std::string name = props.get<std::string>("filename");
         fs::path path = file_resolver()->resolve(name);
@@ -145,6 +150,18 @@ inline Figure read_figure(const Properties &props, const char *ClassName) {
             Throw("%s: parameter 'filename': the patch file \"%s\" does not exist (looked "
                   "for it on the file resolver's paths, relative to the scene)", ClassName, name);
         fig.filename = path.string();
+        if (vecsurf::is_part_file(fig.filename)) {
+            try {
+                vecsurf::Part part = vecsurf::read_part_file(fig.filename);
+                fig.surfaces = std::move(part.surfaces);
+                fig.expr = std::move(part.expr);
+                fig.faces = std::move(part.faces);
+                fig.colors = std::move(part.colors);
+            } catch (const vecsurf::PartError &e) {
+                Throw("%s: parameter 'filename': %s", ClassName, e.what());
+            }
+            return fig;
+        }
         std::vector<vecsurf::BezierPatch> patches;
         try {
             patches = vecsurf::read_bpt_file(fig.filename);
@@ -196,6 +213,12 @@ void set_to_world(vecsurf::Surface &s, const ScalarTransform &M) {
     for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 4; ++c)
             s.to_world[r][c] = (double) M.matrix(r, c);
+    // A trim's tolerance grows with the longest axis to_world stretches
+    s.trim_scale = 0;
+    for (int c = 0; c < 3; ++c)
+        s.trim_scale = std::max(s.trim_scale, std::sqrt(s.to_world[0][c] * s.to_world[0][c] +
+                                                        s.to_world[1][c] * s.to_world[1][c] +
+                                                        s.to_world[2][c] * s.to_world[2][c]));
 }
 
 NAMESPACE_END(mitsuba)

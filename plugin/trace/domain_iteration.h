@@ -36,7 +36,8 @@ struct Counters {
              excluded = 0, searches = 0, boxes = 0, tiny = 0, overflow = 0, stackfull = 0,
              search_regular = 0, search_unknown_hit = 0,
              whole_unique = 0, whole_at_most_one = 0, whole_unknown = 0,
-             plane_settled = 0, plane_nearest = 0, departed = 0;  ///< certificates
+             plane_settled = 0, plane_nearest = 0, departed = 0,  ///< certificates
+             trimmed_away = 0;  ///< a root outside its face's trim
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -217,8 +218,28 @@ public:
     /// certificate or a search would settle, or one the ray starts from and
     /// is not shown to leave, is left for later (Hit::deferred): a root found
     /// anywhere else on the ray answers first.
+    ///
+    /// On a piece of a trimmed face (a CAD part) a root counts only inside
+    /// the trim (Surface::in_trim). When the root proved nearest lies outside
+    /// it, the search settles the piece again, passing over the roots the
+    /// trim rejects: the nearest root that counts, or none.
     Hit intersect_piece(const PreparedRay &pr, const Piece &pc, const Box &box,
                         bool any_hit = false, bool defer = false) const {
+        Hit h = nearest_root(pr, pc, box, any_hit, defer);
+        if (!pc.trimmed || !h.valid() || m_s[pc.surface].in_trim(h.u, h.v)) return h;
+        VECSURF_COUNT(trimmed_away);
+        Hit r;
+        RectCertificate whole = certify_piece(pr, pc);
+        if (whole.verdict == RectCertificate::NoRoot) return r.answer();
+        const Box everywhere{ Vec3(-Inf, -Inf, -Inf), Vec3(Inf, Inf, Inf) };
+        search(pr, pc, everywhere, whole, r, any_hit);
+        return r.answer();
+    }
+
+private:
+    /// The piece's nearest root, the trim aside (intersect_piece).
+    Hit nearest_root(const PreparedRay &pr, const Piece &pc, const Box &box,
+                     bool any_hit, bool defer) const {
         const RayD &ray = pr.ray;
         Hit h;
         VECSURF_COUNT(domains);
@@ -327,7 +348,6 @@ public:
         return h.answer();
     }
 
-private:
     /// The ray's interval inside the slab h0 - grow <= n0 . x <= h1 + grow of
     /// the piece (a piece without a mean normal has n0 = 0 and h0 < 0 < h1:
     /// every ray is inside).
@@ -613,7 +633,8 @@ private:
                 if (!(h.valid() && std::abs(h.u_unwrapped - X.mu) <= X.hu &&
                       std::abs(h.v_unwrapped - X.mv) <= X.hv)) {  // else the root known already
                     Hit r;
-                    if (polish(pr, pc, X.mu, X.mv, X.hu, X.hv, c, box, r) && r.t < h.t) {
+                    if (polish(pr, pc, X.mu, X.mv, X.hu, X.hv, c, box, r) && r.t < h.t &&
+                        (!pc.trimmed || S.in_trim(r.u, r.v))) {
                         h = r;
                         if (any_hit) return;
                     }
@@ -624,8 +645,12 @@ private:
                 VECSURF_COUNT(tiny);
                 double t = dot(m.p - ray.o, ray.d) * pr.inv_dd;
                 if (t >= 0.0 && t <= limit && contains(box, m.p, resolution)) {
-                    h.set(t, X.mu, X.mv, S);
-                    if (any_hit) return;
+                    Hit r;
+                    r.set(t, X.mu, X.mv, S);
+                    if (!pc.trimmed || S.in_trim(r.u, r.v)) {
+                        h = r;
+                        if (any_hit) return;
+                    }
                 }
             }
             if (!drop) {

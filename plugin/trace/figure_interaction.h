@@ -91,27 +91,43 @@ public:
             r[6] = (float) (s.u_max - s.u_min);
             r[7] = (float) (s.v_max - s.v_min);
         }
-        m_is_patches = n > 0 && surfaces[0].is_patch;
-        if (m_is_patches) {
-            // The interaction evaluates every patch at the highest degree:
-            // degree elevation is exact, and one traced evaluation serves all
+        m_has_patches = m_has_expressions = m_rational = false;
+        for (const auto &s : surfaces) {
+            (s.is_patch ? m_has_patches : m_has_expressions) = true;
+            m_rational |= s.is_patch && s.patch.rational;
+        }
+        m_is_patches = m_has_patches && !m_has_expressions;
+        if (m_has_patches) {
+            // The interaction evaluates every patch at the highest degree, in
+            // homogeneous coordinates if one is rational: degree elevation is
+            // exact, and one traced evaluation serves all. A surface that is
+            // not a patch keeps the point (0, 0, 0) of weight 1.
             m_deg_u = m_deg_v = 1;
-            for (const auto &s : surfaces) {
-                m_deg_u = std::max(m_deg_u, s.patch.deg_u);
-                m_deg_v = std::max(m_deg_v, s.patch.deg_v);
-            }
-            size_t stride = 3 * (size_t) (m_deg_u + 1) * (m_deg_v + 1);
+            for (const auto &s : surfaces)
+                if (s.is_patch) {
+                    m_deg_u = std::max(m_deg_u, s.patch.deg_u);
+                    m_deg_v = std::max(m_deg_v, s.patch.deg_v);
+                }
+            const int D = m_rational ? 4 : 3;
+            size_t points = (size_t) (m_deg_u + 1) * (m_deg_v + 1), stride = D * points;
             m_control.assign(stride * n, 0.0);
             for (size_t k = 0; k < n; ++k) {
+                double *c = m_control.data() + stride * k;
+                if (!surfaces[k].is_patch) {
+                    if (D == 4)
+                        for (size_t q = 0; q < points; ++q) c[4 * q + 3] = 1.0;
+                    continue;
+                }
                 vecsurf::BezierPatch e = vecsurf::elevate(surfaces[k].patch, m_deg_u, m_deg_v);
-                std::copy(e.control.begin(), e.control.end(), m_control.begin() + stride * k);
+                for (size_t q = 0; q < points; ++q)
+                    for (int a = 0; a < D; ++a)
+                        c[D * q + a] = a < e.dim() ? e.control[e.dim() * q + a] : 1.0;
             }
         }
         m_ranges_buf = dr::load<FloatBuffer>(m_ranges.data(), m_ranges.size());
-        if (m_is_patches)
+        if (m_has_patches)
             m_control_buf = dr::load<Float64Buffer>(m_control.data(), m_control.size());
     }
-
 
     size_t surface_count() const { return m_surfaces->size(); }
     bool is_patches() const { return m_is_patches; }
@@ -214,32 +230,56 @@ public:
                          const Theta &theta, Mask active) const {
         using J = vecsurf::Jet<Float, Order, vecsurf::DrMath<Float>>;
         J out[3];
-        if (m_is_patches) {
+        bool first = true;  // out holds nothing yet
+        auto take = [&](const J o[3], const Mask &here) {
+            for (int a = 0; a < 3; ++a) {
+                if (first) { out[a] = o[a]; continue; }
+                out[a].v = dr::select(here, o[a].v, out[a].v);
+                out[a].du = dr::select(here, o[a].du, out[a].du);
+                out[a].dv = dr::select(here, o[a].dv, out[a].dv);
+                if constexpr (Order == 2) {
+                    out[a].uu = dr::select(here, o[a].uu, out[a].uu);
+                    out[a].uv = dr::select(here, o[a].uv, out[a].uv);
+                    out[a].vv = dr::select(here, o[a].vv, out[a].vv);
+                }
+            }
+            first = false;
+        };
+        const auto &S = *m_surfaces;
+        bool scalar_patch = false;  // one ray at a time: evaluate only its surface's kind
+        if constexpr (!dr::is_jit_v<Float>) scalar_patch = S[(size_t) surface].is_patch;
+        if (m_has_patches && (dr::is_jit_v<Float> || scalar_patch)) {
             // Bernstein sums in double: near a collapsed edge F_v is a small
             // difference of large terms
             using J64 = vecsurf::Jet<Float64, Order, vecsurf::DrMath<Float64>>;
-            J64 o[3];
-            UInt32 base = surface * (uint32_t) (3 * (m_deg_u + 1) * (m_deg_v + 1));
+            J64 o64[3];
+            const int D = m_rational ? 4 : 3;
+            UInt32 base = surface * (uint32_t) (D * (m_deg_u + 1) * (m_deg_v + 1));
             auto P = [&](int k, int a) {
                 if (surface_count() == 1)
-                    return Float64(m_control[3 * k + a]);
-                return dr::gather<Float64>(m_control_buf, base + (uint32_t) (3 * k + a), active);
+                    return Float64(m_control[D * k + a]);
+                return dr::gather<Float64>(m_control_buf, base + (uint32_t) (D * k + a), active);
             };
-            vecsurf::evaluate_bezier<Order, Float64>(m_deg_u, m_deg_v, P, Float64(u), Float64(v), o);
+            vecsurf::evaluate_patch<Order, Float64>(m_deg_u, m_deg_v, m_rational, P, Float64(u),
+                                                    Float64(v), o64);
+            J o[3];
             for (int a = 0; a < 3; ++a) {
-                out[a].v = Float(o[a].v);
-                out[a].du = Float(o[a].du);
-                out[a].dv = Float(o[a].dv);
+                o[a].v = Float(o64[a].v);
+                o[a].du = Float(o64[a].du);
+                o[a].dv = Float(o64[a].dv);
                 if constexpr (Order == 2) {
-                    out[a].uu = Float(o[a].uu);
-                    out[a].uv = Float(o[a].uv);
-                    out[a].vv = Float(o[a].vv);
+                    o[a].uu = Float(o64[a].uu);
+                    o[a].uv = Float(o64[a].uv);
+                    o[a].vv = Float(o64[a].vv);
                 }
             }
-        } else {
+            take(o, true);
+        }
+        if (m_has_expressions && !scalar_patch) {
             // Expression surfaces; a figure of several evaluates each and selects
             for (size_t k = 0; k < surface_count(); ++k) {
-                const vecsurf::Program &program = (*m_surfaces)[k].program;
+                if (S[k].is_patch) continue;
+                const vecsurf::Program &program = S[k].program;
                 J o[3];
                 const Float *params = theta.constants.data();
                 if constexpr (dr::is_jit_v<Float>) {
@@ -253,21 +293,7 @@ public:
                     vecsurf::evaluate<Order, vecsurf::DrMath<Float>>(program, u, v, regs.data(), o,
                                                                      vecsurf::Pass::All, params);
                 }
-                if (k == 0) {
-                    for (int a = 0; a < 3; ++a) out[a] = o[a];
-                    continue;
-                }
-                Mask here = surface == (uint32_t) k;
-                for (int a = 0; a < 3; ++a) {
-                    out[a].v = dr::select(here, o[a].v, out[a].v);
-                    out[a].du = dr::select(here, o[a].du, out[a].du);
-                    out[a].dv = dr::select(here, o[a].dv, out[a].dv);
-                    if constexpr (Order == 2) {
-                        out[a].uu = dr::select(here, o[a].uu, out[a].uu);
-                        out[a].uv = dr::select(here, o[a].uv, out[a].uv);
-                        out[a].vv = dr::select(here, o[a].vv, out[a].vv);
-                    }
-                }
+                take(o, surface == (uint32_t) k);
             }
         }
         const AffineTransform4f &M = theta.to_world;
@@ -430,10 +456,12 @@ private:
     const std::vector<vecsurf::Surface> *m_surfaces = nullptr;
     bool m_has_singular = false;
     std::vector<float> m_ranges;
-    std::vector<double> m_control;   ///< patches elevated to (m_deg_u, m_deg_v)
+    std::vector<double> m_control;   ///< patches elevated to (m_deg_u, m_deg_v), one slot per surface
     FloatBuffer m_ranges_buf;
     Float64Buffer m_control_buf;
-    bool m_is_patches = false;
+    bool m_is_patches = false;     ///< patches only (a BPT file)
+    bool m_has_patches = false, m_has_expressions = false;
+    bool m_rational = false;       ///< m_control is homogeneous (x w, y w, z w, w)
     int m_deg_u = 0, m_deg_v = 0;
 };
 

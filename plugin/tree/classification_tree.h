@@ -97,6 +97,9 @@ struct Piece {
     /// n0 . F'' is definite over the rectangle (a convex or concave piece):
     /// the iteration's tangent-plane proof is worth trying (a saddle fails it)
     bool one_sided;
+    /// The rectangle is not wholly inside its face's trim (docs/cad.md): a
+    /// root counts only where Surface::in_trim accepts it
+    bool trimmed;
     double u0, u1, v0, v1;      ///< parameter rectangle of the piece
     Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre (cu, cv)
     Vec3f fuu, fuv, fvv;        ///< with these, a Taylor model of F for the seeds

@@ -43,6 +43,7 @@ public:
                 const SampleGrid::Grid &gr = m_g.grid(g);
                 for (uint32_t l = 0; l < gr.nv; ++l) {
                     size_t i = (size_t) (gr.offset + (uint64_t) k * gr.nv + l);
+                    if (m_g.absent(i)) continue;
                     const float *ni = m_g.normal((uint32_t) i);
                     for (int q = 0; q < 3; q += 2) {  // (k + 1, l) and (k, l + 1)
                         uint32_t j;
@@ -190,7 +191,7 @@ public:
         size_t n = (size_t) m_g.samples();
         Vec3 lo(1e300, 1e300, 1e300), hi(-1e300, -1e300, -1e300);
         for (size_t i = 0; i < n; ++i)
-            for (int a = 0; a < 3; ++a) {
+            for (int a = 0; a < 3 && !m_g.absent(i); ++a) {
                 lo[a] = std::min(lo[a], (double) m_g.positions()[3 * i + a]);
                 hi[a] = std::max(hi[a], (double) m_g.positions()[3 * i + a]);
             }
@@ -205,8 +206,12 @@ public:
         Box root{ lo - Vec3(pad, pad, pad), hi + Vec3(pad, pad, pad) };
         m_tree.scale = norm(root.extent());
 
-        m_idx.resize(n);
-        std::iota(m_idx.begin(), m_idx.end(), 0u);
+        // The samples placed: all but those a trim leaves out
+        m_idx.clear();
+        m_idx.reserve(n);
+        for (size_t i = 0; i < n; ++i)
+            if (!m_g.absent(i)) m_idx.push_back((uint32_t) i);
+        n = m_idx.size();
         m_tmp.resize(n);
         m_sample_begin.clear();
 

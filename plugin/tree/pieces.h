@@ -212,6 +212,8 @@ public:
         pc.u1 = u1;
         pc.v0 = v0;
         pc.v1 = v1;
+        // A piece not wholly inside its face's trim tests its roots against it
+        pc.trimmed = S.trim_class(u0, u1, v0, v1) != Trim::Inside;
         // Around an edge collapsed to a point the iteration works in polar
         // coordinates about it (DomainIteration::PolarChart)
         pc.pole = NoPole;

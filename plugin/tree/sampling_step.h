@@ -168,6 +168,9 @@ public:
         // Positions relative to a centre, in float: keeps precision far from the origin
         const Surface &s0 = m_s[0];
         m_origin = s0.eval(0.5 * (s0.u_min + s0.u_max), 0.5 * (s0.v_min + s0.v_max)).p;
+        bool trimmed = false;
+        for (const Surface &s : m_s) trimmed |= (bool) s.trim;
+        m_absent.assign(trimmed ? n : 0, 0);
         std::atomic<bool> bad{ false };
         std::atomic<uint64_t> bad_at{ 0 };
         auto all_rows = rows();
@@ -185,12 +188,13 @@ public:
                     Vec3 q = sp.p - m_origin;
                     Vec3 nn = cross(sp.fu, sp.fv);
                     double len = norm(nn);
-                    if (!std::isfinite(q.x + q.y + q.z) || !std::isfinite(len)) {
+                    if ((!std::isfinite(q.x + q.y + q.z) || !std::isfinite(len)) && !absent(i)) {
                         bad = true;
                         bad_at = i;
                     }
                     // A singular sample (F_u x F_v vanishes against |F_u| |F_v|, as
                     // at a pole) keeps a zero normal: no direction to judge by
+                    if (s.trim && outside_trim(s, gr, gr.u_of(s, k), gr.v_of(s, l), sp)) m_absent[i] = 1;
                     bool singular = is_singular(sp.fu, sp.fv);
                     double sc = (!singular && std::isfinite(len)) ? 1.0 / len : 0.0;
                     for (int a = 0; a < 3; ++a) {
@@ -219,7 +223,7 @@ public:
         const size_t n = (size_t) m_samples;
         double lo[3] = { 1e300, 1e300, 1e300 }, hi[3] = { -1e300, -1e300, -1e300 };
         for (size_t i = 0; i < n; ++i)
-            for (int a = 0; a < 3; ++a) {
+            for (int a = 0; a < 3 && !absent(i); ++a) {
                 lo[a] = std::min(lo[a], (double) m_pos[3 * i + a]);
                 hi[a] = std::max(hi[a], (double) m_pos[3 * i + a]);
             }
@@ -236,8 +240,23 @@ public:
         }
     }
 
+    /* A sample's cell of the grid, one step each way and the tolerance's
+       worth of parameters beyond (by the smaller of the derivatives' lengths
+       there, halved for their change across the cell), against the face's
+       trim: the points the sample stands for are wholly outside. */
+    static bool outside_trim(const Surface &s, const Grid &gr, double u, double v, const SurfacePoint &sp) {
+        double tol = s.trim->tolerance * s.trim_scale;
+        double lu = norm(sp.fu), lv = norm(sp.fv);
+        double ru = 2.0 * gr.du + (lu > 0 ? 2.0 * tol / lu : 1e300),
+               rv = 2.0 * gr.dv + (lv > 0 ? 2.0 * tol / lv : 1e300);
+        ru = std::min(ru, s.u_max - s.u_min);
+        rv = std::min(rv, s.v_max - s.v_min);
+        return s.trim_class(u - ru, u + ru, v - rv, v + rv) == Trim::Outside;
+    }
+
     // Neighbour (k + dk, l + dl) of a sample of surface g, with wrap-around;
-    // false if none (grids of different surfaces are not joined).
+    // false if none (grids of different surfaces are not joined, and a sample
+    // left out of a trimmed face has no neighbours).
     bool neighbour(uint32_t g, uint32_t k, uint32_t l, int dk, int dl, uint32_t &out) const {
         const Grid &gr = m_grid[g];
         int64_t kk = (int64_t) k + dk, ll = (int64_t) l + dl;
@@ -250,7 +269,17 @@ public:
             ll = (ll + gr.nv) % gr.nv;
         }
         out = (uint32_t) (gr.offset + (uint64_t) kk * gr.nv + (uint64_t) ll);
-        return true;
+        return !absent(out);
+    }
+
+    /// A sample of a trimmed face that is left out: every point within a
+    /// grid step of it (and the trim's tolerance beyond) lies outside the
+    /// face's region, so no domain needs it.
+    bool absent(size_t i) const { return !m_absent.empty() && m_absent[i]; }
+    size_t present_count() const {
+        size_t c = 0;
+        for (uint8_t a : m_absent) c += a;
+        return (size_t) m_samples - c;
     }
 
     Vec3 sample_pos(uint32_t i) const {
@@ -274,6 +303,7 @@ public:
     void release() {
         std::vector<float>().swap(m_pos);
         std::vector<float>().swap(m_nrm);
+        std::vector<uint8_t>().swap(m_absent);
     }
 
 private:
@@ -285,6 +315,7 @@ private:
     uint64_t m_samples = 0;
     Vec3 m_origin;
     std::vector<float> m_pos, m_nrm;  // per sample, relative to m_origin
+    std::vector<uint8_t> m_absent;    // per sample of a figure with trims: left out
 };
 
 } // namespace vecsurf

@@ -42,8 +42,12 @@ inline std::string tree_key(const std::vector<Surface> &surfaces, const TreePara
         num(s.u_min); num(s.u_max); num(s.v_min); num(s.v_max);
         for (int r = 0; r < 3; ++r)
             for (int c = 0; c < 3; ++c) num(s.to_world[r][c]);
+        if (s.trim) {  // the region and where the surface lies in the face's parameters
+            integer(s.face); num(s.face_u0); num(s.face_su); num(s.face_v0); num(s.face_sv); num(s.trim_scale);
+            s.trim->append_key(key);
+        }
         if (s.is_patch) {
-            integer(s.patch.deg_u); integer(s.patch.deg_v);
+            integer(s.patch.deg_u); integer(s.patch.deg_v); integer(s.patch.rational);
             put(s.patch.control.data(), s.patch.control.size() * sizeof(double));
         } else {
             for (const Instr &in : s.program.code) {
