@@ -387,3 +387,260 @@ def test_trimmed_area_matches_occ(imported, name):
         f"{name} face {worst} ({faces[worst].face.type}): area {areas[worst]} vs {truth[worst]}"
     total = cad_parts.occ_area(shape)
     assert abs(areas.sum() - total) <= 1e-4 * total
+
+
+# ---------------------------------------------------------------------------
+#  Reversed faces of every kind: the parts turned inside out
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["revolved_profile", "lofted_solid"])
+def test_reversed_shapes_mirror_u(tmp_path, name):
+    """shape.Reversed() reverses every face (B-spline patches and the spline
+    spans of a revolution too): the file's F_u x F_v follows OCC's oriented
+    normal, and the loops still bound the same area."""
+    from OCP.TopAbs import TopAbs_REVERSED
+
+    shape = cad_parts.build(name).Reversed()
+    part = cad.part_from_shape(shape, name)
+    assert all(f.mirrored == (f.shape.Orientation() == TopAbs_REVERSED) for f in part.faces)
+    assert any(f.mirrored and f.type in ("bspline", "revolution") for f in part.faces)
+    back = cad.read_part(cad.write_part(part, tmp_path / "reversed.vsp"))
+    rng = np.random.default_rng(RNG_SEED)
+    for mem, rec in zip(part.faces, back.faces):
+        rec.shape, rec.shape_orientation = mem.shape, mem.shape.Orientation()
+        ff = FileFace(rec)
+        uv = inside_samples(mem.shape, 40, rng)
+        p_occ, n_occ = occ_points(mem.shape, uv)
+        fuv = to_file_uv(ff, uv)
+        p, fu, fv = ff.derivatives(fuv[:, 0], fuv[:, 1])
+        assert np.linalg.norm(p - p_occ, axis=1).max() <= 1e-9 * part.diagonal
+        n = np.cross(fu, fv)
+        size = np.linalg.norm(n, axis=1)
+        ok = size > 1e-6 * size.max()
+        assert np.min(np.sum(n[ok] * n_occ[ok], axis=1) / size[ok]) > 1 - 1e-6
+        area = cad_parts.occ_area(mem.shape)
+        assert abs(trimmed_area(ff) - area) <= 1e-4 * area
+
+
+# ---------------------------------------------------------------------------
+#  Assemblies and colours
+# ---------------------------------------------------------------------------
+
+def test_assembly_placements_and_colors(tmp_path):
+    offsets = ((0.0, 0.0, 0.0), (50.0, 0.0, 5.0))
+    step = cad_parts.colored_assembly(tmp_path / "assembly.step", offsets)
+    part = cad.read_step(step)
+    n = len(cad.shape_faces(cad_parts.build("filleted_box")))
+    assert len(part.faces) == 2 * n
+    np.testing.assert_allclose(part.bounds[0], [0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(part.bounds[1], [80, 20, 17], atol=1e-6)
+    # colours come back in linear RGB (the file holds sRGB); float precision in OCC
+    assert len(part.colors) == 2
+    np.testing.assert_allclose(part.colors[0], (0.9, 0.1, 0.1), atol=1e-6)
+    np.testing.assert_allclose(part.colors[1], (0.1, 0.2, 0.8), atol=1e-6)
+    # the first face of each instance has its own colour, the others the part's
+    assert [f.color for f in part.faces] == ([0] + [1] * (n - 1)) * 2
+    # the second instance is the first moved by its offset
+    ff0 = FileFace(cad.read_part(cad.write_part(part, tmp_path / "a.vsp")).faces[0])
+    ff1 = FileFace(cad.read_part(tmp_path / "a.vsp").faces[n])
+    u0, u1, v0, v1 = ff0.face.range
+    u, v = np.array([(u0 + u1) / 2]), np.array([(v0 + v1) / 2])
+    np.testing.assert_allclose(ff1.eval(u, v) - ff0.eval(u, v), [offsets[1]], atol=1e-9)
+
+
+def test_part_without_colors_writes_none(imported):
+    _, part, back, _ = imported("filleted_box")
+    assert back.colors == [] and all(f.color == -1 for f in back.faces)
+
+
+# ---------------------------------------------------------------------------
+#  The benchmark part and Open CASCADE's reference mesh
+# ---------------------------------------------------------------------------
+
+def test_benchmark_part_has_fifty_faces_with_bsplines(tmp_path):
+    step = cad_parts.benchmark_part(tmp_path / "benchmark.step")
+    out = cad.import_step(step)
+    assert out == step.with_suffix(".vsp")
+    counts = cad.read_part(out).counts()
+    assert sum(counts.values()) >= 50 and counts.get("bspline", 0) >= 4
+    assert {"plane", "cylinder", "sphere", "torus"} <= set(counts)
+
+
+def test_reference_mesh_is_outward_and_in_face_order(imported, tmp_path):
+    from OCP.BRepGProp import BRepGProp
+    from OCP.GProp import GProp_GProps
+
+    shape, part, _, _ = imported("filleted_box")
+    step = cad_parts.write_step(shape, tmp_path / "box.step")
+    vertices, triangles, face = cad_parts.reference_mesh(step, 1e-4)
+    assert face.shape == (len(triangles),) and set(face) == set(range(len(part.faces)))
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    cross = np.cross(b - a, c - a)
+    # outward winding: the closed mesh's signed volume is the solid's
+    volume = float(np.sum(np.einsum("ij,ij->i", a, np.cross(b, c)))) / 6
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props)
+    assert abs(volume - props.Mass()) <= 1e-3 * props.Mass()
+    areas = np.bincount(face, np.linalg.norm(cross, axis=1) / 2)
+    truth = [cad_parts.occ_area(f.shape) for f in part.faces]
+    np.testing.assert_allclose(areas, truth, rtol=1e-2)
+    v2, t2, f2 = cad_parts.reference_mesh(shape, 1e-4)
+    assert len(t2) == len(triangles) and np.array_equal(f2, face)
+
+
+# ---------------------------------------------------------------------------
+#  Bad input
+# ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def box_step(tmp_path_factory):
+    return cad_parts.filleted_box(tmp_path_factory.mktemp("bad") / "box.step")
+
+
+def _expect_error(path, *words):
+    with pytest.raises(cad.CadError) as info:
+        cad.import_step(path, path.with_suffix(".vsp"))
+    message = str(info.value)
+    assert str(path) in message, message
+    for w in words:
+        assert w in message, message
+    assert not path.with_suffix(".vsp").exists(), "a partial output file was left"
+    assert not list(path.parent.glob(".*.tmp")), "a temporary file was left"
+    return message
+
+
+def test_missing_file(tmp_path):
+    _expect_error(tmp_path / "nothing.step", "no such file")
+
+
+def test_not_a_step_file(tmp_path):
+    path = tmp_path / "notes.step"
+    path.write_text("solid cube\n  facet normal 0 0 1\nendsolid\n")
+    _expect_error(path, "not a STEP file")
+
+
+def test_truncated_step_file(tmp_path, box_step):
+    path = tmp_path / "truncated.step"
+    data = box_step.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    _expect_error(path, "truncated")
+
+
+def test_corrupted_step_file(tmp_path, box_step):
+    text = box_step.read_text()
+    start = text.index("DATA;") + 3000
+    path = tmp_path / "garbled.step"
+    path.write_text(text[:start] + "#@!$ (((garbage;\n" + text[start + 400:])
+    _expect_error(path, "corrupted")
+
+
+def test_step_file_with_broken_references(tmp_path, box_step):
+    text = box_step.read_text()
+    path = tmp_path / "dangling.step"
+    path.write_text(re.sub(r"ADVANCED_FACE\('',\(#\d+\)", "ADVANCED_FACE('',(#987654321)", text,
+                           count=3))
+    _expect_error(path, "corrupted")
+
+
+def test_step_file_without_shapes(tmp_path, box_step):
+    text = box_step.read_text()
+    path = tmp_path / "empty.step"
+    path.write_text(text[:text.index("DATA;")] + "DATA;\nENDSEC;\nEND-ISO-10303-21;\n")
+    _expect_error(path, "no shape")
+
+
+def test_unconvertible_face_is_named(tmp_path):
+    """An offset surface (of a Bezier patch) has no exact form here: the error
+    names the face's index and type."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace
+    from OCP.Geom import Geom_BezierSurface, Geom_OffsetSurface
+    from OCP.collections import Array2_gp_Pnt
+    from OCP.gp import gp_Pnt
+
+    poles = Array2_gp_Pnt(1, 3, 1, 3)
+    for i in range(3):
+        for j in range(3):
+            poles.SetValue(i + 1, j + 1, gp_Pnt(i, j, 0.3 * ((i - 1) ** 2 - (j - 1) ** 2)))
+    surface = Geom_OffsetSurface(Geom_BezierSurface(poles), 0.25)
+    face = BRepBuilderAPI_MakeFace(surface, 0.0, 1.0, 0.0, 1.0, 1e-7).Face()
+    path = cad_parts.write_step(face, tmp_path / "offset.step")
+    message = _expect_error(path, "face 0", "OffsetSurface")
+    assert "B-spline" in message
+
+
+def test_missing_extra_says_how_to_install(monkeypatch, box_step, tmp_path):
+    monkeypatch.setitem(sys.modules, "OCP", None)   # `import OCP` now fails
+    with pytest.raises(cad.CadError) as info:
+        cad.import_step(box_step, tmp_path / "box.vsp")
+    assert isinstance(info.value, ImportError)
+    assert "pip install .[cad]" in str(info.value)
+
+
+# ---------------------------------------------------------------------------
+#  The command line, the cache and STEP files as scenes
+# ---------------------------------------------------------------------------
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "vecsurf", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_import(box_step, tmp_path):
+    out = tmp_path / "box.vsp"
+    r = _cli("import", box_step, "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert "26 faces (6 plane, 12 cylinder, 8 sphere)" in r.stdout and str(out) in r.stdout
+    assert cad.read_part(out).counts() == EXPECTED_TYPES["filleted_box"]
+    bad = tmp_path / "bad.step"
+    bad.write_text("not a step file\n")
+    r = _cli("import", bad)
+    assert r.returncode == 1 and "not a STEP file" in r.stderr and "Traceback" not in r.stderr
+    assert not bad.with_suffix(".vsp").exists()
+
+
+def test_conversion_is_cached_by_content(box_step, tmp_path, monkeypatch):
+    monkeypatch.setenv("VECSURF_CACHE", str(tmp_path / "cache"))
+    first = cad.cached_part_file(box_step)
+    assert first.parent == tmp_path / "cache"
+    assert first.name == f"{cad.file_sha256(box_step)}-v{cad.IMPORTER_VERSION}.vsp"
+    stamp = first.stat().st_mtime_ns
+    copy = tmp_path / "same.stp"
+    copy.write_bytes(box_step.read_bytes())
+    assert cad.cached_part_file(copy) == first and first.stat().st_mtime_ns == stamp
+
+
+def test_step_scene_frames_the_part(box_step, tmp_path, monkeypatch):
+    monkeypatch.setenv("VECSURF_CACHE", str(tmp_path / "cache"))
+    scene = cad.part_scene(box_step)
+    (shape,) = scene.iter("shape")
+    assert shape.get("type") == "vectorsurface"
+    (filename,) = [p for p in shape if p.get("name") == "filename"]
+    assert Path(filename.get("value")) == cad.cached_part_file(box_step)
+    lookat = scene.find("sensor/transform/lookat")
+    origin = np.array([float(x) for x in lookat.get("origin").split(",")])
+    target = np.array([float(x) for x in lookat.get("target").split(",")])
+    np.testing.assert_allclose(target, [15, 10, 6], atol=1e-9)
+    assert np.linalg.norm(origin - target) > 2 * 19   # outside the box's sphere
+    # colours: a fixed one now; the mesh_attribute path once the plugin has face_color
+    assert scene.find("shape/bsdf/rgb").get("name") == "reflectance"
+    steps = cad_parts.colored_assembly(tmp_path / "asm.step")
+    textured = cad.part_scene(steps, face_colors=True)
+    tex = textured.find("shape/bsdf/texture")
+    assert tex.get("type") == "mesh_attribute"
+    assert tex.find("string").get("value") == cad.FACE_COLOR_ATTRIBUTE
+    assert "face_" in cad.FACE_COLOR_ATTRIBUTE   # Mitsuba's rule for attribute names
+
+
+def test_xml_scene_step_filename_is_converted(box_step, tmp_path, monkeypatch):
+    import xml.etree.ElementTree as ET
+
+    monkeypatch.setenv("VECSURF_CACHE", str(tmp_path / "cache"))
+    root = ET.fromstring('<scene version="3.0.0"><shape type="vectorsurface">'
+                         f'<string name="filename" value="{box_step.name}"/></shape></scene>')
+    assert cad.convert_step_references(root, [box_step.parent]) == 1
+    value = root.find("shape/string").get("value")
+    assert Path(value) == cad.cached_part_file(box_step)
+    missing = ET.fromstring('<shape type="vectorsurface"><string name="filename" '
+                            'value="gone.step"/></shape>')
+    with pytest.raises(cad.CadError, match="gone.step"):
+        cad.convert_step_references(missing, [tmp_path])

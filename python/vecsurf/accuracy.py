@@ -262,15 +262,27 @@ def _load_xml(root: ET.Element, folders: list[Path], params: dict):
 def load_file(path, **params):
     """mi.load_file, with gamma and min_distance that a vectorsurface lacks
     derived from the scene's sensors (see the module's documentation).
-    `params` set the scene's <default> parameters, as for mi.load_file."""
+    `params` set the scene's <default> parameters, as for mi.load_file.
+
+    A STEP file (.step, .stp) loads as a scene showing the part
+    (vecsurf.cad.part_scene); a vectorsurface of an XML scene whose filename is
+    a STEP file reads the part converted from it. Conversions are cached
+    (vecsurf.cad.cache_dir())."""
     import mitsuba as mi
+
+    from vecsurf import cad
 
     path = Path(path)
     folder = path.resolve().parent
-    root = ET.parse(path).getroot()
-    if root.tag != "scene":
-        return mi.load_file(str(path), **params)
-    folders = [folder]
-    _inline_includes(root, folder, folders)
+    if path.suffix.lower() in cad.STEP_SUFFIXES:
+        root, folders = cad.part_scene(path), [folder]
+    else:
+        root, folders = ET.parse(path).getroot(), [folder]
+        if root.tag != "scene":
+            if not cad.convert_step_references(root, folders):
+                return mi.load_file(str(path), **params)
+            return _load_xml(root, folders, params)
+        _inline_includes(root, folder, folders)
+        cad.convert_step_references(root, folders)
     return _with_accuracy(root, _vector_elements, _has_property, _put_property,
                           lambda tree: _load_xml(tree, folders, params))

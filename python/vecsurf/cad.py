@@ -1047,3 +1047,125 @@ def cached_part_file(step_path) -> Path:
     if not target.exists():
         import_step(step_path, target)
     return target
+
+
+def read_part_header(path) -> tuple[tuple[np.ndarray, np.ndarray] | None, list]:
+    """The bounding box (the importer's '# bounds' comment, None without it) and
+    the colours of a part file, read without its faces."""
+    bounds, colors = None, []
+    with open(path, encoding="utf-8") as fh:
+        first = fh.readline().split()
+        if first[:1] != ["vecsurf-part"]:
+            raise CadError(f"vecsurf: {path} is not a vecsurf part file")
+        for line in fh:
+            s = line.strip()
+            if s.startswith("# bounds "):
+                vals = np.array([float(x) for x in s.split()[2:]])
+                bounds = (vals[:3], vals[3:])
+            elif s.startswith("colors "):
+                colors = [tuple(float(x) for x in fh.readline().split())
+                          for _ in range(int(s.split()[1]))]
+                break
+    return bounds, colors
+
+
+# ---------------------------------------------------------------------------
+#  A scene showing a part
+# ---------------------------------------------------------------------------
+
+#: The shape attribute through which vectorsurface gives each face's colour to
+#: Mitsuba's mesh_attribute texture (whose name must hold "face_" or "vertex_").
+FACE_COLOR_ATTRIBUTE = "face_color"
+
+#: Whether the plugin exposes FACE_COLOR_ATTRIBUTE. Until it does, part_scene
+#: gives a part with colours one colour (its first face's); switch this (or
+#: pass face_colors=True) once it does.
+PLUGIN_FACE_COLORS = False
+
+#: The colour of a part without colours (linear RGB).
+DEFAULT_COLOR = (0.55, 0.57, 0.6)
+
+
+def _bsdf(colors, face_colors: bool):
+    import xml.etree.ElementTree as ET
+
+    bsdf = ET.Element("bsdf", type="diffuse")
+    if face_colors and colors:
+        tex = ET.SubElement(bsdf, "texture", type="mesh_attribute", name="reflectance")
+        ET.SubElement(tex, "string", name="name", value=FACE_COLOR_ATTRIBUTE)
+    else:
+        rgb = colors[0] if colors else DEFAULT_COLOR
+        ET.SubElement(bsdf, "rgb", name="reflectance", value=", ".join(_g(c) for c in rgb))
+    return bsdf
+
+
+def part_scene(step_path, face_colors: bool | None = None):
+    """A Mitsuba scene (an XML element) showing a STEP part: a perspective camera
+    framing its bounding box from above the front right, z up, a constant and a
+    directional emitter, and the part as a vectorsurface reading its (cached)
+    part file, diffuse in its faces' colours. Its defaults spp, resx and resy
+    are the scene parameters of `python -m vecsurf render`."""
+    import xml.etree.ElementTree as ET
+
+    vsp = cached_part_file(step_path)
+    bounds, colors = read_part_header(vsp)
+    if bounds is None:
+        raise CadError(f"vecsurf: {vsp} has no '# bounds' line; delete it from the cache "
+                       f"({cache_dir()}) so that it is converted again")
+    lo, hi = bounds
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-9)
+    fov_x, aspect = 35.0, 480 / 640
+    half = math.atan(math.tan(math.radians(fov_x) / 2) * aspect)  # the narrower, vertical
+    view = np.array([1.0, -1.3, 0.8])
+    origin = centre + view / np.linalg.norm(view) * 1.1 * radius / math.sin(half)
+
+    def vec(p):
+        return ", ".join(_g(x) for x in p)
+
+    scene = ET.Element("scene", version="3.0.0")
+    for name, value in (("spp", "64"), ("resx", "640"), ("resy", "480")):
+        ET.SubElement(scene, "default", name=name, value=value)
+    integrator = ET.SubElement(scene, "integrator", type="path")
+    ET.SubElement(integrator, "integer", name="max_depth", value="6")
+    sensor = ET.SubElement(scene, "sensor", type="perspective")
+    ET.SubElement(sensor, "float", name="fov", value=_g(fov_x))
+    to_world = ET.SubElement(sensor, "transform", name="to_world")
+    ET.SubElement(to_world, "lookat", origin=vec(origin), target=vec(centre), up="0, 0, 1")
+    sampler = ET.SubElement(sensor, "sampler", type="independent")
+    ET.SubElement(sampler, "integer", name="sample_count", value="$spp")
+    film = ET.SubElement(sensor, "film", type="hdrfilm")
+    ET.SubElement(film, "integer", name="width", value="$resx")
+    ET.SubElement(film, "integer", name="height", value="$resy")
+    ambient = ET.SubElement(scene, "emitter", type="constant")
+    ET.SubElement(ambient, "rgb", name="radiance", value="0.3")
+    sun = ET.SubElement(scene, "emitter", type="directional")
+    ET.SubElement(sun, "vector", name="direction", value=vec(-np.array([0.6, -0.3, 1.0])))
+    ET.SubElement(sun, "rgb", name="irradiance", value="2.5")
+    shape = ET.SubElement(scene, "shape", type="vectorsurface")
+    ET.SubElement(shape, "string", name="filename", value=str(vsp))
+    shape.append(_bsdf(colors, PLUGIN_FACE_COLORS if face_colors is None else face_colors))
+    return scene
+
+
+def convert_step_references(root, folders) -> int:
+    """Point every vectorsurface of an XML tree whose filename is a STEP file at
+    its converted part file (resolved in `folders`, the scene's first); returns
+    how many were converted."""
+    count = 0
+    for shape in root.iter("shape"):
+        if shape.get("type") != "vectorsurface":
+            continue
+        for prop in shape:
+            value = prop.get("value", "")
+            if prop.get("name") != "filename" or not value.lower().endswith(STEP_SUFFIXES):
+                continue
+            path = Path(value)
+            candidates = [path] if path.is_absolute() else [Path(f) / path for f in folders]
+            found = next((c for c in candidates if c.exists()), None)
+            if found is None:
+                raise CadError(f"vecsurf: vectorsurface filename '{value}': no such STEP file "
+                               "(looked in " + ", ".join(str(f) for f in folders) + ")")
+            prop.set("value", str(cached_part_file(found)))
+            count += 1
+    return count

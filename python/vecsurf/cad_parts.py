@@ -370,6 +370,47 @@ lofted_solid = _writer("lofted_solid")
 benchmark_part = _writer("benchmark_part")
 
 
+def colored_assembly(path, offsets=((0.0, 0.0, 0.0), (50.0, 0.0, 0.0)),
+                     part_color=(0.1, 0.2, 0.8), face_color=(0.9, 0.1, 0.1)) -> Path:
+    """An assembly of one part, the filleted box, placed at each of `offsets`:
+    the part coloured `part_color` (linear RGB), its first face `face_color`.
+    Written with the XCAF writer (STEPCAFControl_Writer, AP214), which keeps
+    colours and placements."""
+    from OCP.IFSelect import IFSelect_RetDone
+    from OCP.Quantity import Quantity_Color, Quantity_TOC_RGB
+    from OCP.STEPCAFControl import STEPCAFControl_Writer
+    from OCP.STEPControl import STEPControl_AsIs
+    from OCP.TCollection import TCollection_ExtendedString
+    from OCP.TDocStd import TDocStd_Document
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.XCAFDoc import XCAFDoc_ColorType, XCAFDoc_DocumentTool
+    from OCP.gp import gp_Trsf, gp_Vec
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    box = build("filleted_box")
+    doc = TDocStd_Document(TCollection_ExtendedString("XmlXCAF"))
+    shapes = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    colors = XCAFDoc_DocumentTool.ColorTool_s(doc.Main())
+    surf = XCAFDoc_ColorType.XCAFDoc_ColorSurf
+    assembly = shapes.NewShape()
+    part = shapes.AddShape(box, False)
+    colors.SetColor(part, Quantity_Color(*part_color, Quantity_TOC_RGB), surf)
+    first = shapes.AddSubShape(part, cad.shape_faces(box)[0].shape)
+    colors.SetColor(first, Quantity_Color(*face_color, Quantity_TOC_RGB), surf)
+    for offset in offsets:
+        move = gp_Trsf()
+        move.SetTranslation(gp_Vec(*offset))
+        shapes.AddComponent(assembly, part, TopLoc_Location(move))
+    shapes.UpdateAssemblies()
+    with cad.quiet_occ():
+        writer = STEPCAFControl_Writer()
+        writer.SetColorMode(True)
+        if not writer.Transfer(doc, STEPControl_AsIs) or writer.Write(str(path)) != IFSelect_RetDone:
+            raise RuntimeError(f"vecsurf.cad_parts: could not write the STEP file {path}")
+    return path
+
+
 # ---------------------------------------------------------------------------
 #  Truths: Open CASCADE's own mesh and area
 # ---------------------------------------------------------------------------

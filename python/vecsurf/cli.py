@@ -1,4 +1,4 @@
-"""Command-line tools: ``python -m vecsurf {plugin-dir,render,tessellate,bench,study,fit}``."""
+"""Command-line tools: ``python -m vecsurf {plugin-dir,render,import,tessellate,bench,study,fit}``."""
 
 from __future__ import annotations
 
@@ -159,6 +159,26 @@ def cmd_tessellate(args) -> int:
     return 0
 
 
+def cmd_import(args) -> int:
+    from vecsurf import cad
+
+    source = Path(args.step)
+    target = Path(args.output) if args.output else source.with_suffix(".vsp")
+    t0 = time.perf_counter()
+    try:
+        part = cad.read_step(source)
+        cad.write_part(part, target)
+    except cad.CadError as e:
+        print(e, file=sys.stderr)
+        return 1
+    counts = ", ".join(f"{n} {t}" for t, n in part.counts().items())
+    surfaces = sum(len(f.surfaces) for f in part.faces)
+    print(f"{source}: {len(part.faces)} faces ({counts}), {surfaces} surfaces, "
+          f"{len(part.colors)} colours")
+    print(f"wrote {target} ({time.perf_counter() - t0:.2f} s)")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from vecsurf import bench
 
@@ -247,6 +267,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set a scene <default> parameter; may repeat")
     s.add_argument("-v", "--verbose", action="store_true", help="print the full tree statistics")
     s.set_defaults(func=cmd_render)
+
+    s = sub.add_parser("import", help="convert a STEP file to a part file (.vsp) for vectorsurface",
+                       description="Read a STEP file (AP203, AP214, AP242) with Open CASCADE and "
+                       "write its faces as exact trimmed surfaces, the part file of docs/cad.md. "
+                       "Needs the CAD extra: pip install .[cad].")
+    s.add_argument("step", help="the STEP file (.step, .stp)")
+    s.add_argument("-o", "--output", help="the part file (default: beside the input, with .vsp)")
+    s.set_defaults(func=cmd_import)
 
     s = sub.add_parser("tessellate", help="write the surfaces of a scene or shape XML as PLY meshes")
     s.add_argument("input", help="scene or shape XML holding vectorsurface (or vectormesh) shapes")
