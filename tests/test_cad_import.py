@@ -169,14 +169,16 @@ def trimmed_area(ff: FileFace) -> float:
     """Integral of |F_u x F_v| over the loops' even-odd inside. Strips between
     consecutive vertex u's (and the surfaces' u edges) hold straight edges, so
     at each Gauss u the inside is a union of exact v intervals, which are cut
-    at the surfaces' v edges and integrated by Gauss-Legendre."""
+    at the surfaces' v edges (and in eighths of the loops' v extent) and
+    integrated by Gauss-Legendre."""
     loops = ff.face.loops
     a = np.concatenate(loops)
     b = np.concatenate([np.roll(loop, -1, axis=0) for loop in loops])
     lo, hi = a[:, 0].min(), a[:, 0].max()
     breaks = np.unique(np.concatenate([a[:, 0], ff.rects[:, :2].ravel(), np.linspace(lo, hi, 65)]))
     breaks = breaks[(breaks >= lo) & (breaks <= hi)]
-    v_cuts = np.unique(ff.rects[:, 2:].ravel())
+    v_cuts = np.unique(np.concatenate([ff.rects[:, 2:].ravel(),
+                                       np.linspace(a[:, 1].min(), a[:, 1].max(), 9)]))
     cells = np.concatenate([[-np.inf], v_cuts, [np.inf]])
     xu, wu = (_GU[0] + 1) / 2, _GU[1] / 2
     xv, wv = (_GV[0] + 1) / 2, _GV[1] / 2
@@ -230,14 +232,9 @@ def imported(tmp_path_factory):
             shape = cad_parts.build(name)
             step = cad_parts.write_step(shape, folder / f"{name}.step")
             part = cad.read_step(step)
-            vsp = cad.write_part(part, folder / f"{name}.vsp")
-            back = cad.read_part(vsp)
-            faces = []
-            for mem, rec in zip(part.faces, back.faces):
-                rec.shape = mem.shape
-                rec.shape_orientation = mem.shape.Orientation()
-                faces.append(FileFace(rec))
-            cache[name] = (shape, part, back, faces)
+            vsp = folder / f"{name}.vsp"
+            faces = file_faces(part, vsp)
+            cache[name] = (shape, part, cad.read_part(vsp), faces)
         return cache[name]
     return get
 
@@ -281,28 +278,48 @@ def test_round_trip_keeps_every_face(imported, name):
     np.testing.assert_allclose(read, built, rtol=1e-5)  # OCC integrates B-spline faces to ~1e-6
 
 
-@pytest.mark.parametrize("name", PARTS)
-def test_surfaces_and_normals_match_occ(imported, name):
+def check_points_and_normals(ff: FileFace, count: int, rng, diagonal: float, what: str):
+    """At `count` random points inside the face: the file's F within 1e-9 of the
+    diagonal of Open CASCADE's, and F_u x F_v along its outward normal."""
     from OCP.TopAbs import TopAbs_REVERSED
 
+    uv = inside_samples(ff.face.shape, count, rng)
+    p_occ, n_occ = occ_points(ff.face.shape, uv)
+    fuv = to_file_uv(ff, uv)
+    p, fu, fv = ff.derivatives(fuv[:, 0], fuv[:, 1])
+    label = (f"{what} face {ff.face.step_index} ({ff.face.type}, "
+             f"{'reversed' if ff.face.shape_orientation == TopAbs_REVERSED else 'forward'})")
+    err = np.linalg.norm(p - p_occ, axis=1).max()
+    assert err <= 1e-9 * diagonal, f"{label}: off by {err:.3g}"
+    n = np.cross(fu, fv)
+    size = np.linalg.norm(n, axis=1)
+    ok = size > 1e-6 * size.max()      # away from poles
+    cos = np.sum(n[ok] * n_occ[ok], axis=1) / size[ok]
+    assert cos.min() > 1 - 1e-6, f"{label}: normal off, cos {cos.min():.6f}"
+
+
+def check_area(ff: FileFace, what: str, truth=None):
+    area = trimmed_area(ff)
+    truth = cad_parts.occ_area(ff.face.shape) if truth is None else truth
+    assert abs(area - truth) <= 1e-4 * truth, \
+        f"{what} face {ff.face.step_index} ({ff.face.type}): area {area} vs {truth}"
+    return area
+
+
+def file_faces(part: cad.Part, path) -> list[FileFace]:
+    """The part written to `path` and read back, each face given its OCC face."""
+    back = cad.read_part(cad.write_part(part, path))
+    for mem, rec in zip(part.faces, back.faces):
+        rec.shape, rec.shape_orientation = mem.shape, mem.shape.Orientation()
+    return [FileFace(rec) for rec in back.faces]
+
+
+@pytest.mark.parametrize("name", PARTS)
+def test_surfaces_and_normals_match_occ(imported, name):
     shape, part, back, faces = imported(name)
     rng = np.random.default_rng(RNG_SEED)
-    tol = 1e-9 * part.diagonal
-    per_face = max(20, 400 // len(faces))
     for ff in faces:
-        uv = inside_samples(ff.face.shape, per_face, rng)
-        p_occ, n_occ = occ_points(ff.face.shape, uv)
-        fuv = to_file_uv(ff, uv)
-        p, fu, fv = ff.derivatives(fuv[:, 0], fuv[:, 1])
-        err = np.linalg.norm(p - p_occ, axis=1).max()
-        assert err <= tol, f"{name} face {ff.face.step_index} ({ff.face.type}): off by {err:.3g}"
-        n = np.cross(fu, fv)
-        size = np.linalg.norm(n, axis=1)
-        ok = size > 1e-6 * size.max()      # away from poles
-        cos = np.sum(n[ok] * n_occ[ok], axis=1) / size[ok]
-        assert cos.min() > 1 - 1e-6, (f"{name} face {ff.face.step_index} ({ff.face.type}, "
-                                      f"{'reversed' if ff.face.shape_orientation == TopAbs_REVERSED else 'forward'}): "
-                                      f"normal off, cos {cos.min():.6f}")
+        check_points_and_normals(ff, max(20, 400 // len(faces)), rng, part.diagonal, name)
 
 
 @pytest.mark.parametrize("name", PARTS)
@@ -332,8 +349,11 @@ def test_normals_point_out_of_the_solid(imported, name):
         for q, d in zip(p, n):
             classifier.Perform(gp_Pnt(*(q + delta * d)), 1e-9 * part.diagonal)
             assert classifier.State() == TopAbs_OUT, f"{name} face {ff.face.step_index}: not out"
-            classifier.Perform(gp_Pnt(*(q - delta * d)), 1e-9 * part.diagonal)
-            assert classifier.State() == TopAbs_IN, f"{name} face {ff.face.step_index}: not in"
+            inside = []
+            for step in (delta, delta / 100):  # the thread thins to nothing at its rims
+                classifier.Perform(gp_Pnt(*(q - step * d)), 1e-9 * part.diagonal)
+                inside.append(classifier.State() == TopAbs_IN)
+            assert any(inside), f"{name} face {ff.face.step_index}: not in"
 
 
 @pytest.mark.parametrize("name", PARTS)
@@ -380,13 +400,9 @@ def test_loops_lie_on_the_boundary_edges(imported, name):
 @pytest.mark.parametrize("name", PARTS)
 def test_trimmed_area_matches_occ(imported, name):
     shape, part, back, faces = imported(name)
-    areas = np.array([trimmed_area(ff) for ff in faces])
-    truth = np.array([cad_parts.occ_area(ff.face.shape) for ff in faces])
-    worst = int(np.argmax(np.abs(areas - truth) / truth))
-    assert abs(areas[worst] - truth[worst]) <= 1e-4 * truth[worst], \
-        f"{name} face {worst} ({faces[worst].face.type}): area {areas[worst]} vs {truth[worst]}"
+    areas = [check_area(ff, name) for ff in faces]
     total = cad_parts.occ_area(shape)
-    assert abs(areas.sum() - total) <= 1e-4 * total
+    assert abs(sum(areas) - total) <= 1e-4 * total
 
 
 # ---------------------------------------------------------------------------
@@ -404,22 +420,93 @@ def test_reversed_shapes_mirror_u(tmp_path, name):
     part = cad.part_from_shape(shape, name)
     assert all(f.mirrored == (f.shape.Orientation() == TopAbs_REVERSED) for f in part.faces)
     assert any(f.mirrored and f.type in ("bspline", "revolution") for f in part.faces)
-    back = cad.read_part(cad.write_part(part, tmp_path / "reversed.vsp"))
     rng = np.random.default_rng(RNG_SEED)
-    for mem, rec in zip(part.faces, back.faces):
-        rec.shape, rec.shape_orientation = mem.shape, mem.shape.Orientation()
-        ff = FileFace(rec)
-        uv = inside_samples(mem.shape, 40, rng)
-        p_occ, n_occ = occ_points(mem.shape, uv)
-        fuv = to_file_uv(ff, uv)
-        p, fu, fv = ff.derivatives(fuv[:, 0], fuv[:, 1])
-        assert np.linalg.norm(p - p_occ, axis=1).max() <= 1e-9 * part.diagonal
-        n = np.cross(fu, fv)
-        size = np.linalg.norm(n, axis=1)
-        ok = size > 1e-6 * size.max()
-        assert np.min(np.sum(n[ok] * n_occ[ok], axis=1) / size[ok]) > 1 - 1e-6
-        area = cad_parts.occ_area(mem.shape)
-        assert abs(trimmed_area(ff) - area) <= 1e-4 * area
+    for ff in file_faces(part, tmp_path / "reversed.vsp"):
+        check_points_and_normals(ff, 40, rng, part.diagonal, name)
+        check_area(ff, name)
+
+
+def swept_faces():
+    """Faces on surfaces of revolution and extrusion of every basis the importer
+    writes (line, circle, ellipse, Bezier, B-spline, a periodic B-spline whose
+    face leaves its base period), each also reversed."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace
+    from OCP.GeomAPI import GeomAPI_Interpolate
+    from OCP.Geom import (Geom_BezierCurve, Geom_Circle, Geom_Ellipse, Geom_Line,
+                          Geom_SurfaceOfLinearExtrusion, Geom_SurfaceOfRevolution)
+    from OCP.collections import Array1_gp_Pnt, HArray1_gp_Pnt
+    from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir, gp_Pnt
+
+    axis = gp_Ax1(gp_Pnt(1, -2, 0.5), gp_Dir(0.2, 0.1, 1))
+    bezier_poles = Array1_gp_Pnt(1, 4)
+    for i, p in enumerate([(3, 0, 0), (4, 0.5, 1), (2.5, -0.5, 2), (3.5, 0, 3)], 1):
+        bezier_poles.SetValue(i, gp_Pnt(*p))
+    loop = HArray1_gp_Pnt(1, 6)
+    for i in range(6):
+        a = 2 * math.pi * i / 6
+        loop.SetValue(i + 1, gp_Pnt(2 * math.cos(a), 1.2 * math.sin(a) + 0.3 * math.cos(3 * a), 0))
+    periodic = GeomAPI_Interpolate(loop, True, 1e-9)
+    periodic.Perform()
+    spline = periodic.Curve()
+    t0, t1 = spline.FirstParameter(), spline.LastParameter()
+    frame = gp_Ax2(gp_Pnt(3, 0, 1), gp_Dir(0.3, 1, 0.2), gp_Dir(1, -0.3, 0))
+    cases = [
+        (Geom_SurfaceOfRevolution(Geom_Line(gp_Pnt(3, 0, 0), gp_Dir(0.4, 0.3, 1)), axis), (0, 4.5, -1, 2)),
+        (Geom_SurfaceOfRevolution(Geom_Circle(frame, 0.7), axis), (0, 2 * math.pi, 0, 2 * math.pi)),
+        (Geom_SurfaceOfRevolution(Geom_Ellipse(frame, 0.9, 0.4), axis), (0.5, 5.0, 0.2, 5.0)),
+        (Geom_SurfaceOfRevolution(Geom_BezierCurve(bezier_poles), axis), (0, 5.5, 0.1, 0.9)),
+        (Geom_SurfaceOfLinearExtrusion(Geom_Ellipse(frame, 1.5, 0.6), gp_Dir(0.1, 0.2, 1)), (0, 5.9, 0, 3)),
+        (Geom_SurfaceOfLinearExtrusion(Geom_Circle(frame, 1.1), gp_Dir(0, 0.3, 1)), (1, 4, -1, 1)),
+        (Geom_SurfaceOfLinearExtrusion(spline, gp_Dir(0, -0.2, 1)),
+         (t0 + 0.3 * (t1 - t0), t0 + 1.3 * (t1 - t0), 0, 2)),
+    ]
+    faces = [BRepBuilderAPI_MakeFace(surface, *map(float, bounds), 1e-7).Face() for surface, bounds in cases]
+    return faces + [f.Reversed() for f in faces]
+
+
+def rectangle_area(face) -> float:
+    """The area of a face that is its surface's whole (u, v) rectangle, from OCC's
+    derivatives by 20-point Gauss-Legendre on 16 x 4 cells."""
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.BRepTools import BRepTools
+    from OCP.gp import gp_Pnt, gp_Vec
+
+    s = BRepAdaptor_Surface(face)
+    u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
+    x, w = np.polynomial.legendre.leggauss(20)
+    us = (u0 + (u1 - u0) * (np.arange(16)[:, None] + (x + 1) / 2) / 16).ravel()
+    vs = (v0 + (v1 - v0) * (np.arange(4)[:, None] + (x + 1) / 2) / 4).ravel()
+    wu = np.tile(w, 16) * (u1 - u0) / 32
+    wv = np.tile(w, 4) * (v1 - v0) / 8
+    p, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    total = 0.0
+    for u, a in zip(us, wu):
+        for v, b in zip(vs, wv):
+            s.D1(float(u), float(v), p, du, dv)
+            total += a * b * du.Crossed(dv).Magnitude()
+    return total
+
+
+def test_swept_surfaces_of_every_basis(tmp_path):
+    from OCP.BRep import BRep_Builder
+    from OCP.TopoDS import TopoDS_Compound
+
+    compound = TopoDS_Compound()
+    builder = BRep_Builder()
+    builder.MakeCompound(compound)
+    for face in swept_faces():
+        builder.Add(compound, face)
+    part = cad.part_from_shape(compound, "swept")
+    assert part.counts() == {"revolution": 8, "extrusion": 6}
+    spans = [len(f.surfaces) for f in part.faces]
+    assert spans[3] == 1 and spans[6] >= 7, spans      # a Bezier: one span; the periodic spline: all, twice round
+    rng = np.random.default_rng(RNG_SEED)
+    # BRepGProp misjudges some of these (an extrusion of an ellipse by 3 %): the
+    # truth is OCC's own F_u x F_v integrated over the face, a (u, v) rectangle
+    truth = [rectangle_area(f.shape) for f in part.faces[: len(part.faces) // 2]] * 2
+    for ff, area in zip(file_faces(part, tmp_path / "swept.vsp"), truth):
+        check_points_and_normals(ff, 40, rng, part.diagonal, "swept")
+        check_area(ff, "swept", area)
 
 
 # ---------------------------------------------------------------------------
