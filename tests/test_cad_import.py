@@ -509,6 +509,53 @@ def test_swept_surfaces_of_every_basis(tmp_path):
         check_area(ff, "swept", area)
 
 
+def test_trimmed_rational_and_nurbs_faces(tmp_path):
+    """A rectangular trim of a cylinder is written as the cylinder; a rational
+    Bezier face is one weighted patch; the filleted box and a cylinder converted
+    to NURBS (BRepBuilderAPI_NurbsConvert: rational B-spline faces, the
+    cylinder's side periodic) keep their points, normals and areas."""
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace, BRepBuilderAPI_NurbsConvert
+    from OCP.Geom import Geom_BezierSurface, Geom_CylindricalSurface, Geom_RectangularTrimmedSurface
+    from OCP.TopoDS import TopoDS_Compound
+    from OCP.collections import Array2_double, Array2_gp_Pnt
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCylinder
+    from OCP.gp import gp_Ax2, gp_Ax3, gp_Dir, gp_Pnt
+
+    trimmed = Geom_RectangularTrimmedSurface(
+        Geom_CylindricalSurface(gp_Ax3(gp_Pnt(1, 2, 3), gp_Dir(0, 1, 1)), 2.0), 0.5, 2.5, -1.0, 1.5)
+    poles, weights = Array2_gp_Pnt(1, 3, 1, 4), Array2_double(1, 3, 1, 4)
+    for i in range(3):
+        for j in range(4):
+            poles.SetValue(i + 1, j + 1, gp_Pnt(2 * i, 1.5 * j, math.sin(i + 2 * j)))
+            weights.SetValue(i + 1, j + 1, 1.0 + 0.5 * ((i + j) % 2))
+    compound = TopoDS_Compound()
+    builder = BRep_Builder()
+    builder.MakeCompound(compound)
+    for surface in (trimmed, Geom_BezierSurface(poles, weights)):
+        face = BRepBuilderAPI_MakeFace(surface, 1e-7).Face()
+        builder.Add(compound, face)
+        builder.Add(compound, face.Reversed())
+    for solid in (cad_parts.build("filleted_box"),
+                  BRepPrimAPI_MakeCylinder(gp_Ax2(gp_Pnt(0, 0, 0), gp_Dir(1, 0, 1)), 3.0, 4.0).Shape()):
+        builder.Add(compound, BRepBuilderAPI_NurbsConvert(solid, True).Shape())
+    part = cad.part_from_shape(compound, "forms")
+    assert [f.type for f in part.faces[:4]] == ["cylinder", "cylinder", "bezier", "bezier"]
+    assert part.counts()["bspline"] == 26 + 3
+    periodic = part.faces[-3]   # the cylinder's side: a periodic B-spline, all round
+    assert periodic.range[1] - periodic.range[0] == pytest.approx(2 * math.pi)
+    bezier = part.faces[2].surfaces[0]
+    assert bezier.degrees == (2, 3) and np.ptp(bezier.points[..., 3]) == 0.5
+    assert any(np.ptp(s.points[..., 3]) > 0.1 for f in part.faces[4:] for s in f.surfaces)
+    # BRepGProp is 0.27 % off on the NURBS cylinder's side, 0.16 % on its caps:
+    # their truths are 2 pi r h and pi r^2
+    exact = [None] * (len(part.faces) - 3) + [2 * math.pi * 3 * 4] + [math.pi * 9] * 2
+    rng = np.random.default_rng(RNG_SEED)
+    for ff, area in zip(file_faces(part, tmp_path / "forms.vsp"), exact):
+        check_points_and_normals(ff, 30, rng, part.diagonal, "forms")
+        check_area(ff, "forms", area)
+
+
 # ---------------------------------------------------------------------------
 #  Assemblies and colours
 # ---------------------------------------------------------------------------
