@@ -122,10 +122,10 @@ class Face:
     color: int
     tolerance: float
     range: tuple[float, float, float, float]
-    loops: list[np.ndarray]                    # each (M, 2): u v
-    surfaces: list[Surface]
+    loops: list[np.ndarray] = field(repr=False)        # each (M, 2): u v
+    surfaces: list[Surface] = field(repr=False)
     mirrored: bool = False
-    shape: object = None
+    shape: object = field(default=None, repr=False)
 
 
 @dataclass
@@ -753,8 +753,7 @@ def _trim_loops(face, eps: float, index: int, source: str):
             exact = c2d.GetType() == GeomAbs_Line
             if BRep_Tool.Degenerated_s(edge) and not exact:
                 # a pole: one point in space, so only its (u, v) shape matters
-                seg = [(c2d.Value(t0 + (t1 - t0) * k / 32).X(), c2d.Value(t0 + (t1 - t0) * k / 32).Y())
-                       for k in range(32)]
+                seg = [c2d.Value(t0 + (t1 - t0) * k / 32).Coord() for k in range(32)]
                 err = 0.0
             else:
                 seg, err = _flatten_edge(c2d, surface, t0, t1, eps, exact)
@@ -903,11 +902,20 @@ def _g(x: float) -> str:
     return f"{float(x):.17g}"
 
 
+_BOUNDS = "# bounds "
+
+
+def _bounds_comment(line: str):
+    """The bounding box of an importer's '# bounds x0 y0 z0 x1 y1 z1' line."""
+    vals = np.array([float(x) for x in line[len(_BOUNDS):].split()])
+    return vals[:3], vals[3:]
+
+
 def _part_lines(part: Part):
     yield f"vecsurf-part {FORMAT_VERSION}"
     yield f"# from {part.source} by the vecsurf STEP importer {IMPORTER_VERSION}"
     if part.bounds is not None:
-        yield "# bounds " + " ".join(_g(x) for x in np.concatenate(part.bounds))
+        yield _BOUNDS + " ".join(_g(x) for x in np.concatenate(part.bounds))
     yield f"colors {len(part.colors)}"
     for c in part.colors:
         yield " ".join(_g(x) for x in c)
@@ -963,9 +971,8 @@ def read_part(path) -> Part:
     body = []
     for ln in lines:
         s = ln.strip()
-        if s.startswith("# bounds "):
-            vals = np.array([float(x) for x in s.split()[2:]])
-            bounds = (vals[:3], vals[3:])
+        if s.startswith(_BOUNDS):
+            bounds = _bounds_comment(s)
         elif s and not s.startswith("#"):
             body.append(s)
     pos = 0
@@ -1059,9 +1066,8 @@ def read_part_header(path) -> tuple[tuple[np.ndarray, np.ndarray] | None, list]:
             raise CadError(f"vecsurf: {path} is not a vecsurf part file")
         for line in fh:
             s = line.strip()
-            if s.startswith("# bounds "):
-                vals = np.array([float(x) for x in s.split()[2:]])
-                bounds = (vals[:3], vals[3:])
+            if s.startswith(_BOUNDS):
+                bounds = _bounds_comment(s)
             elif s.startswith("colors "):
                 colors = [tuple(float(x) for x in fh.readline().split())
                           for _ in range(int(s.split()[1]))]
