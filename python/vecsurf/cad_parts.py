@@ -160,7 +160,7 @@ def bottle_shape(width: float = 50.0, height: float = 70.0, thickness: float = 3
     from OCP.GeomAbs import GeomAbs_Plane
     from OCP.collections import List_TopoDS_Shape as TopTools_ListOfShape
     from OCP.TopoDS import TopoDS, TopoDS_Compound
-    from OCP.gp import gp, gp_Ax2, gp_Ax2d, gp_Ax3, gp_Dir, gp_Dir2d, gp_Pnt, gp_Pnt2d, gp_Trsf, gp_Vec
+    from OCP.gp import gp, gp_Ax2, gp_Ax2d, gp_Ax3, gp_Dir2d, gp_Pnt, gp_Pnt2d, gp_Trsf, gp_Vec
 
     w, h, t = width, height, thickness
     e1 = _segment((-w / 2, 0, 0), (-w / 2, -t / 4, 0))
