@@ -39,7 +39,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   echo "vecsurf: building and installing the package (compiles the plugin, about a minute)" >&2
   "$py" -m pip install -q --upgrade pip
   "$py" -m pip install -q "scikit-build-core>=0.10" "nanobind>=2.0" "mitsuba==3.9.1" \
-      "drjit==1.5.0" numpy OpenEXR matplotlib tqdm pytest pytest-timeout hypothesis cmake ninja
+      "drjit==1.5.0" numpy OpenEXR matplotlib tqdm pytest pytest-timeout hypothesis cmake ninja \
+      cadquery-ocp-novtk  # the cad extra: the STEP tests need Open CASCADE
   "$py" -m pip install -q --no-build-isolation --force-reinstall --no-deps .
   echo "$digest" > "$stamp"
 fi

@@ -1086,7 +1086,7 @@ FACE_COLOR_ATTRIBUTE = "face_color"
 #: Whether the plugin exposes FACE_COLOR_ATTRIBUTE. Until it does, part_scene
 #: gives a part with colours one colour (its first face's); switch this (or
 #: pass face_colors=True) once it does.
-PLUGIN_FACE_COLORS = False
+PLUGIN_FACE_COLORS = True
 
 #: The colour of a part without colours (linear RGB).
 DEFAULT_COLOR = (0.55, 0.57, 0.6)

@@ -1,0 +1,177 @@
+"""CAD parts traced as they are (docs/cad.md), against Open CASCADE's own
+truths: parts made here with Open CASCADE, written to STEP and read back as a
+user would (`vecsurf.cad.import_step`), then rendered by vectorsurface.
+
+- 30 000 random rays per part against OCC's fine tessellation (BRepMesh at a
+  deflection of 1e-5 of the part's diagonal): no holes where the mesh is hit at
+  |cos| >= 0.05, and every hit within 1e-4 of the diagonal of the mesh's
+  (measured along the normal: the mesh's own chord error grows as 1 / |cos|
+  along the ray);
+- 10 000 rays aimed at points of the edges that two faces share, from the side
+  of each face: every one hits;
+- the trimmed area against BRepGProp's, normals out of the solid.
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("OCP", reason="the CAD extra is not installed: pip install .[cad]")
+
+import mitsuba as mi  # noqa: E402
+
+import vecsurf  # noqa: E402,F401
+from vecsurf import cad, cad_parts  # noqa: E402
+
+PARTS = ["filleted_box", "plate_with_holes", "bottle", "revolved_profile", "lofted_solid"]
+RAYS = 30000
+EDGE_RAYS = 10000
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    """Each part: its STEP file, part file, shape, OCC mesh and diagonal."""
+    mi.set_variant("llvm_ad_rgb")
+    root = tmp_path_factory.mktemp("parts")
+    out = {}
+    for name in PARTS:
+        shape = cad_parts.build(name)
+        step = cad_parts.write_step(shape, root / f"{name}.step")
+        vsp = cad.import_step(step, root / f"{name}.vsp")
+        faces = [f.shape for f in cad.step_faces(step)]
+        out[name] = dict(step=step, vsp=vsp, faces=faces, diagonal=cad.faces_diagonal(faces))
+    return out
+
+
+def scene_of(info):
+    return mi.load_dict({"type": "scene", "part": {"type": "vectorsurface", "filename": str(info["vsp"])}})
+
+
+def mesh_scene(vertices, triangles):
+    mesh = mi.Mesh("reference", len(vertices), len(triangles))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(vertices.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(triangles.astype(np.uint32).ravel())
+    params.update()
+    return mi.load_dict({"type": "scene", "mesh": mesh})
+
+
+def random_rays(lo, hi, n, rng):
+    """Rays from a sphere around the box through random points of the box."""
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo)
+    d = rng.normal(size=(3, n))
+    o = centre[:, None] + 2.0 * radius * d / np.linalg.norm(d, axis=0)
+    target = lo[:, None] + rng.random((3, n)) * (hi - lo)[:, None]
+    return o, target - o
+
+
+def trace(scene, o, d):
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*o.astype(np.float32)), mi.Vector3f(*d.astype(np.float32))))
+    return np.array(si.is_valid()), np.array(si.t), np.array(si.p), np.array(si.n)
+
+
+@pytest.mark.parametrize("name", PARTS)
+def test_part_against_fine_tessellation(parts, name):
+    info = parts[name]
+    diag = info["diagonal"]
+    V, T, _ = cad_parts.reference_mesh(info["step"], 1e-5)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    o, d = random_rays(lo, hi, RAYS, np.random.default_rng(hash(name) % 2**32))
+    hit_m, t_m, p_m, n_m = trace(mesh_scene(V, T), o, d)
+    hit_v, t_v, p_v, n_v = trace(scene_of(info), o, d)
+    unit = d / np.linalg.norm(d, axis=0)
+    cos_m = np.abs(np.sum(n_m * unit, axis=0))
+    clear = hit_m & (cos_m >= 0.05)
+    holes = clear & ~hit_v
+    assert clear.sum() > 0.2 * RAYS
+    assert holes.sum() == 0, f"{name}: {holes.sum()} holes of {clear.sum()} rays"
+    # Same hit, to the mesh's accuracy along the normal
+    both = clear & hit_v
+    gap = np.abs(t_v - t_m)[both] * np.linalg.norm(d, axis=0)[both] * cos_m[both]
+    far = gap > 1e-4 * diag
+    assert far.sum() == 0, f"{name}: {far.sum()} hits off the mesh's by up to {gap.max() / diag:.2e} of the diagonal"
+    # Normals out of the solid, as the mesh's (wound outwards)
+    agree = np.sum(n_v * n_m, axis=0)[both]
+    assert np.mean(agree > 0.9) > 0.999
+
+
+def shared_edge_points(faces, n, rng):
+    """Points of edges shared by two faces, with each face's outward normal there."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepAdaptor import BRepAdaptor_Curve
+    from OCP.BRepLProp import BRepLProp_SLProps
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.GeomAPI import GeomAPI_ProjectPointOnSurf
+    from OCP.TopAbs import TopAbs_EDGE, TopAbs_REVERSED
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+
+    groups = []  # edges that are the same edge (IsSame), with their faces
+    for k, f in enumerate(faces):
+        ex = TopExp_Explorer(f, TopAbs_EDGE)
+        while ex.More():
+            e = TopoDS.Edge(ex.Current())
+            if not BRep_Tool.Degenerated_s(e):
+                for g in groups:
+                    if g[0][1].IsSame(e):
+                        g.append((k, e))
+                        break
+                else:
+                    groups.append([(k, e)])
+            ex.Next()
+    shared = [g for g in groups if len({k for k, _ in g}) == 2]
+    assert shared, "no shared edges"
+    points, normals = [], []
+    for _ in range(n):
+        pair = shared[rng.integers(len(shared))]
+        curve = BRepAdaptor_Curve(pair[0][1])
+        t = curve.FirstParameter() + rng.random() * (curve.LastParameter() - curve.FirstParameter())
+        p = curve.Value(t)
+        ns = []
+        for k, _ in pair[:2]:
+            face = faces[k]
+            surf = BRep_Tool.Surface_s(face)
+            proj = GeomAPI_ProjectPointOnSurf(p, surf)
+            u, v = proj.LowerDistanceParameters()
+            props = BRepLProp_SLProps(BRepAdaptor_Surface(face), u, v, 1, 1e-9)
+            nn = np.array(props.Normal().Coord()) if props.IsNormalDefined() else np.zeros(3)
+            ns.append(-nn if face.Orientation() == TopAbs_REVERSED else nn)
+        points.append(p.Coord())
+        normals.append(ns)
+    return np.array(points), np.array(normals)
+
+
+@pytest.mark.parametrize("name", PARTS)
+def test_shared_edges_are_closed(parts, name):
+    """Rays at points within 1e-6 (of the diagonal) of shared edges, inside
+    the solid, from outside each of the two faces: all hit before the point
+    (a ray from outside to a point inside crosses the boundary: through a
+    crack between the faces it would not)."""
+    info = parts[name]
+    diag = info["diagonal"]
+    rng = np.random.default_rng(7)
+    points, normals = shared_edge_points(info["faces"], EDGE_RAYS // 2, rng)
+    scene = scene_of(info)
+    for side in (0, 1):
+        n = normals[:, side]
+        ok = np.linalg.norm(n, axis=1) > 0.5
+        jitter = rng.normal(size=n.shape) * 0.3
+        d = -(n + jitter)
+        d /= np.linalg.norm(d, axis=1)[:, None]
+        inward = -(normals[:, 0] + normals[:, 1])
+        inward /= np.maximum(np.linalg.norm(inward, axis=1), 1e-12)[:, None]
+        target = points + inward * rng.uniform(0.1e-6, 1e-6, (len(points), 1)) * diag
+        o = target - d * 0.5 * diag
+        hit, t, _, _ = trace(scene, o.T, d.T)
+        missed = ok & ~hit
+        assert missed.sum() == 0, f"{name}: {missed.sum()} of {ok.sum()} rays at shared edges missed"
+        beyond = ok & hit & (t > 0.5 * diag + 1e-4 * diag)
+        assert beyond.sum() == 0, f"{name}: {beyond.sum()} rays at shared edges went past the edge"
+
+
+@pytest.mark.parametrize("name", PARTS)
+def test_area_matches_occ(parts, name):
+    info = parts[name]
+    shape = scene_of(info).shapes()[0]
+    area = shape.surface_area()[0]
+    occ = cad_parts.occ_area(cad_parts.build(name))
+    assert abs(area - occ) < 1e-4 * occ, f"{name}: {area} against Open CASCADE's {occ}"
