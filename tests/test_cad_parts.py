@@ -175,3 +175,44 @@ def test_area_matches_occ(parts, name):
     area = shape.surface_area()[0]
     occ = cad_parts.occ_area(cad_parts.build(name))
     assert abs(area - occ) < 1e-4 * occ, f"{name}: {area} against Open CASCADE's {occ}"
+
+
+def test_gallery_bottle_against_occ_mesh(tmp_path):
+    """scenes/bottle.xml (its part file converted from scenes/bottle.step, as
+    shipped) against the same scene with the bottle as Open CASCADE's mesh at
+    a chord error of 1e-4 of its size: the gallery's bounds (mean relative depth
+    difference <= 5e-4, <= 1.5% of the pixels off by 1% in depth or 0.05 in the
+    normal), and the shipped part file is what the importer writes today."""
+    from conftest import ROOT, save_failure_images
+
+    mi.set_variant("llvm_ad_rgb")
+    scenes = ROOT / "scenes"
+    fresh = cad.import_step(scenes / "bottle.step", tmp_path / "bottle.vsp")
+    body = lambda p: [l for l in p.read_text().splitlines() if not l.startswith("#")]  # noqa: E731
+    assert body(fresh) == body(scenes / "bottle.vsp"), "scenes/bottle.vsp is stale: re-import bottle.step"
+    V, T, _ = cad_parts.reference_mesh(scenes / "bottle.step", 1e-4)
+    mesh = mi.Mesh("bottle", len(V), len(T))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(V.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(T.astype(np.uint32).ravel())
+    params.update()
+    ply = tmp_path / "bottle.ply"
+    mesh.write_ply(str(ply))
+    xml = (scenes / "bottle.xml").read_text()
+    meshed = xml.replace('<shape type="vectorsurface" id="bottle">', '<shape type="ply" id="bottle">') \
+                .replace('value="bottle.vsp"', f'value="{ply}"')
+    mi.file_resolver().prepend(str(scenes))
+    kw = dict(spp="4", resx="64", resy="48")
+    vec = mi.load_file(str(scenes / "bottle.xml"), **kw)
+    ref = mi.load_string(meshed, **kw)
+    aov = mi.load_dict({"type": "aov", "aovs": "dd:depth,nn:sh_normal"})
+    a = np.array(mi.render(vec, integrator=aov, seed=0), dtype=np.float64)
+    b = np.array(mi.render(ref, integrator=aov, seed=0), dtype=np.float64)
+    assert np.isfinite(a).all()
+    rel = np.abs(a[..., 0] - b[..., 0]) / np.maximum(b[..., 0], 1e-3)
+    bad = (rel > 1e-2) | (np.linalg.norm(a[..., 1:4] - b[..., 1:4], axis=2) > 0.05)
+    if not (rel.mean() <= 5e-4 and bad.mean() <= 0.015):
+        folder = save_failure_images("gallery_bottle", {"vectorsurface_depth": a[..., 0],
+                                                        "occ_mesh_depth": b[..., 0]})
+        pytest.fail(f"bottle: mean relative depth difference {rel.mean():.3g}, "
+                    f"{bad.mean():.2%} of the pixels differ; images in {folder}")

@@ -258,3 +258,41 @@ def test_bad_part_files_name_the_line(tmp_path, text, message):
     with pytest.raises(RuntimeError, match="parameter 'filename'") as e:
         load(tmp_path, text)
     assert message in str(e.value)
+
+
+def test_gallery_part_renders_with_the_stock_mitsuba_command(tmp_path):
+    """scenes/bottle.xml, a CAD part from its shipped part file, through the
+    `mitsuba` executable (no Open CASCADE needed to render it)."""
+    import subprocess
+    from conftest import ROOT
+
+    out = tmp_path / "bottle.exr"
+    exe = ROOT / ".venv" / "bin" / "mitsuba"
+    r = subprocess.run([str(exe) if exe.exists() else "mitsuba", "-m", "llvm_ad_rgb", "-a",
+                        vecsurf.plugin_dir(), "-Dspp=4", "-Dresx=64", "-Dresy=48", "-o", str(out),
+                        str(ROOT / "scenes" / "bottle.xml")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    mi.set_variant("llvm_ad_rgb")
+    img = np.array(mi.Bitmap(str(out)))
+    assert img.shape[:2] == (48, 64) and np.isfinite(img).all()
+    # The bottle (blue) against the grey stage: its middle column is bluer than red
+    mid = img[10:40, 28:36]
+    assert np.mean(mid[..., 2] > 1.3 * mid[..., 0]) > 0.8
+
+
+def test_part_with_to_world(tmp_path):
+    """to_world scales the part and its trims' tolerance: twice the size, four
+    times the area, the hole still where the loops say."""
+    mi.set_variant("llvm_ad_rgb")
+    scene, _ = load(tmp_path, part([face("plane", [expression("u", "v", "0")], [SQUARE, HOLE])]),
+                    to_world=mi.ScalarTransform4f().translate([1, 2, 3]) @ mi.ScalarTransform4f().scale(2.0))
+    n_hole = len(HOLE)
+    area = 1.0 - 0.5 * n_hole * 0.25 ** 2 * np.sin(2 * np.pi / n_hole)
+    assert abs(scene.shapes()[0].surface_area()[0] - 4 * area) < 1e-4 * 4 * area
+    rng = np.random.default_rng(9)
+    x, y = rng.uniform(0, 1, 5000), rng.uniform(0, 1, 5000)
+    hit, t, p, _, _ = trace(scene, (1 + 2 * x, 2 + 2 * y, np.full(5000, 4.0)), (0, 0, -1))
+    truth = ~inside_polygon(x, y, HOLE)
+    clear = distance_to_polygon(x, y, HOLE) > 1e-6
+    assert np.sum(hit[clear] != truth[clear]) == 0
+    assert np.max(np.abs(p[2][hit] - 3)) < 1e-5

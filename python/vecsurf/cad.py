@@ -955,6 +955,11 @@ def write_part(part: Part, out_path) -> Path:
             for line in _part_lines(part):
                 fh.write(line)
                 fh.write("\n")
+        # mkstemp makes the file private; a converted part is as readable as
+        # any file the user writes
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, out_path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
