@@ -296,3 +296,27 @@ def test_part_with_to_world(tmp_path):
     clear = distance_to_polygon(x, y, HOLE) > 1e-6
     assert np.sum(hit[clear] != truth[clear]) == 0
     assert np.max(np.abs(p[2][hit] - 3)) < 1e-5
+
+
+def test_nearest_root_that_the_trim_keeps(variant, tmp_path):
+    """A half cylinder (y >= 0) trimmed to its left quarter: a ray along -x at
+    height y = 0.5 crosses it twice, first where the trim cuts it away; the hit
+    is the second crossing, on the kept quarter (the piece's nearest root that
+    counts, not its nearest root)."""
+    arc = "cos(u)", "sin(u)", "v"
+    keep = [(np.pi / 2, 0), (np.pi, 0), (np.pi, 1), (np.pi / 2, 1)]
+    scene, _ = load(tmp_path, part([face("cylinder", [expression(*arc, rect=(0, np.pi, 0, 1))], [keep],
+                                         rng=(0, np.pi, 0, 1))]))
+    rng = np.random.default_rng(10)
+    n = 2000 if variant.startswith("llvm") else 300
+    y, z = rng.uniform(0.05, 0.95, n), rng.uniform(0.05, 0.95, n)
+    hit, t, p, nrm, _ = trace(scene, (np.full(n, 2.0), y, z), (-1, 0, 0))
+    assert hit.all()
+    assert np.max(np.abs(p[0] + np.sqrt(1 - y ** 2))) < 1e-5
+    # From the other side the kept quarter is the first crossing
+    hit, t, p, nrm, _ = trace(scene, (np.full(n, -2.0), y, z), (1, 0, 0))
+    assert hit.all() and np.max(np.abs(p[0] + np.sqrt(1 - y ** 2))) < 1e-5
+    # Rays that cross only the quarter cut away miss
+    x = rng.uniform(0.1, 0.9, n)
+    hit, _, _, _, _ = trace(scene, (x, np.full(n, 2.0), z), (0, -1, 0))
+    assert not hit.any()
