@@ -12,7 +12,12 @@ alternatives a user would pick, as ratios measured side by side in one run.
   no hit (the floor of the walk);
 - the trees' build time and memory against the memory of the meshes
   (positions and indices, and all Mitsuba keeps of a mesh), the load of the
-  16 tori and of an exponential shell.
+  16 tori and of an exponential shell;
+- a CAD part (`cad_parts.benchmark_part`: 55 faces, B-spline ones among them)
+  imported from STEP, against Open CASCADE's meshes of it at chord errors 1e-3
+  and 1e-4 of its diagonal: render time, the tree's memory against the
+  meshes', the import and the load (tree build) against the meshing. `--cad`
+  runs this row alone; without the cad extra it is skipped, saying so.
 
 With `--on-demand`: the cost of computing interaction fields nobody asked
 for. The vector torus in a diffuse, untextured scene and in a textured,
@@ -33,6 +38,7 @@ import platform
 import re
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -276,10 +282,10 @@ def tori(n: int, shape=None):
     return out
 
 
-def mesh_bytes(vertices: int, triangles: int) -> tuple[int, int]:
+def mesh_bytes(vertices: int, triangles: int, uv: bool = True) -> tuple[int, int]:
     """A mesh's positions and indices (float32, uint32), and all Mitsuba keeps
-    of it here (positions, normals, uv per vertex)."""
-    return vertices * 12 + triangles * 12, vertices * 32 + triangles * 12
+    of it here (positions, normals and, with `uv`, texture coordinates per vertex)."""
+    return vertices * 12 + triangles * 12, vertices * (32 if uv else 24) + triangles * 12
 
 
 def load_time(shape: dict) -> tuple[float, object]:
@@ -290,6 +296,184 @@ def load_time(shape: dict) -> tuple[float, object]:
     return time.perf_counter() - t0, loaded
 
 
+# ---------------------------------------------------------------------------
+#  A CAD part against its tessellations (`bench --cad`, and the bench's last row)
+# ---------------------------------------------------------------------------
+
+#: Open CASCADE's chord errors (BRepMesh's linear deflection) of the meshes the
+#: part is raced against, as fractions of the part's bounding-box diagonal
+CAD_CHORDS = (1e-3, 1e-4)
+
+CAD_SKIP = "CAD row skipped: the cad extra is not installed: pip install .[cad]"
+
+
+def cad_available() -> bool:
+    from vecsurf import cad
+
+    try:
+        cad.require_occ()
+    except cad.CadExtraMissing:
+        return False
+    return True
+
+
+def triangle_mesh(vertices, triangles, normals: bool = False, name: str = "mesh"):
+    """A Mitsuba mesh of (N, 3) vertices and (M, 3) triangles; with `normals`,
+    vertex normals that Mitsuba computes from the triangles (smooth across the
+    triangles sharing a vertex, so sharp where the vertices are not shared)."""
+    import mitsuba as mi
+
+    mesh = mi.Mesh(name, len(vertices), len(triangles), has_vertex_normals=normals)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(triangles, np.uint32).ravel())
+    params.update()
+    if normals:
+        mesh.recompute_vertex_normals()
+    return mesh
+
+
+def fit_box(lo, hi, width: float = 2.4, bottom: float = -0.6) -> tuple[float, np.ndarray]:
+    """(scale, offset) such that x -> scale x + offset puts the box lo..hi in the
+    bench's frame (where the torus and the teapot stand): centred on the z axis,
+    its larger horizontal side `width` long, its bottom at z = `bottom`."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    scale = width / max(hi[0] - lo[0], hi[1] - lo[1])
+    centre = 0.5 * (lo + hi)
+    return scale, np.array([-scale * centre[0], -scale * centre[1], bottom - scale * lo[2]])
+
+
+def cad_row(res: int, spp: int, repeats: int, folder=None, part: str = "benchmark_part") -> dict:
+    """The CAD row, measured: `part` of vecsurf.cad_parts written to STEP (in
+    `folder`, else a temporary one), imported, loaded as a vectorsurface, and
+    Open CASCADE's meshes of it at CAD_CHORDS; the three rendered in turns in
+    the bench's scene (`repeats` timed renders each after a warm-up).
+
+    Returns a dict: the part's faces and surfaces, `step_read` and `import`
+    seconds, `vector` (load and tree-build seconds, tree bytes and domains,
+    median render seconds) and `meshes` (per chord: triangles, vertices, the
+    seconds of Open CASCADE's meshing (STEP read included, as the import's)
+    and of making the Mitsuba mesh, bytes as mesh_bytes counts them, median
+    render seconds, vector / mesh ratio)."""
+    import tempfile
+
+    import mitsuba as mi
+
+    from vecsurf import cad, cad_parts
+
+    cad.require_occ()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(folder if folder is not None else tmp)
+        step = cad_parts.write_step(cad_parts.build(part), root / f"{part}.step")
+        t0 = time.perf_counter()
+        cad.step_faces(step)
+        step_read = time.perf_counter() - t0
+        # the import as `python -m vecsurf import` does it: read, convert, write
+        t0 = time.perf_counter()
+        imported = cad.read_step(step)
+        vsp = cad.write_part(imported, root / f"{part}.vsp")
+        import_s = time.perf_counter() - t0
+
+        lo, hi = cad.read_part_header(vsp)[0]
+        scale, offset = fit_box(lo, hi)
+        fit = mi.ScalarTransform4f().translate(offset.tolist()) @ mi.ScalarTransform4f().scale(float(scale))
+        # gamma nudged off the default: a tree of its own, so the load builds it
+        # (the plugin shares trees of the same content and settings)
+        vector = {"type": "vectorsurface", "filename": str(vsp), "to_world": fit,
+                  "gamma": 2.0**-10 * (1 + 3e-9)}
+        load_s, loaded = load_time(vector)
+        st = tree_stats(loaded)
+        scenes = [scene_with(vector, res, spp)]
+        del loaded
+        meshes = []
+        for chord in CAD_CHORDS:
+            t0 = time.perf_counter()
+            V, T, _ = cad_parts.reference_mesh(step, chord)
+            mesh_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            mesh = triangle_mesh(scale * V + offset, T, normals=True, name=f"occ_{chord:g}")
+            mitsuba_s = time.perf_counter() - t0
+            scenes.append(scene_with(mesh, res, spp))
+            meshes.append(dict(chord=chord, triangles=len(T), vertices=len(V), mesh_s=mesh_s,
+                               mitsuba_s=mitsuba_s, bytes=mesh_bytes(len(V), len(T), uv=False)))
+        times, _, _ = time_renders(scenes, repeats)
+    for m, t in zip(meshes, times[1:]):
+        m.update(render_s=t, ratio=times[0] / t)
+    return dict(part=part, faces=len(imported.faces), face_types=imported.counts(),
+                surfaces=sum(len(f.surfaces) for f in imported.faces), step_read=step_read,
+                import_s=import_s, res=res, spp=spp, repeats=repeats,
+                vector=dict(load_s=load_s, build_s=st["build_time"], tree_bytes=int(st["tree_memory"]),
+                            domains=int(st["domains"]), render_s=times[0]),
+                meshes=meshes)
+
+
+def _chord(x: float) -> str:
+    return f"{x:.0e}".replace("e-0", "e-")
+
+
+def cad_report(row: dict) -> tuple[list, list]:
+    """The CAD row as bench prints it: (table rows (name, vector s, mesh s,
+    ratio), sentences on loads and memory)."""
+    v = row["vector"]
+    name_a = f"vectorsurface part {row['faces']} faces"
+    table, lines = [], []
+    for m in row["meshes"]:
+        name_b = f"mesh part {m['triangles']} tris ({_chord(m['chord'])})"
+        table.append((f"{name_a} / {name_b}", v["render_s"], m["render_s"], m["ratio"]))
+        print(f"{name_a:30s} {v['render_s']:7.3f} s   {name_b:34s} {m['render_s']:7.3f} s   "
+              f"ratio {m['ratio']:5.2f}")
+    kinds = ", ".join(f"{n} {t}" for t, n in row["face_types"].items())
+    lines.append(f"CAD part ({row['part']}: {row['faces']} faces, {kinds}; {row['surfaces']} surfaces): "
+                 f"STEP read {row['step_read']:.2f} s, import {row['import_s']:.2f} s, load "
+                 f"{v['load_s']:.2f} s (tree build {v['build_s']:.3f} s), tree {v['domains']} "
+                 f"domains, {v['tree_bytes']} bytes")
+    for m in row["meshes"]:
+        lines.append(f"CAD part mesh at chord error {_chord(m['chord'])} of the diagonal: {m['triangles']} "
+                     f"tris, {m['vertices']} vertices; Open CASCADE's meshing {m['mesh_s']:.2f} s "
+                     f"(STEP read included), Mitsuba mesh {m['mitsuba_s']:.3f} s; positions + indices "
+                     f"{m['bytes'][0]} bytes (tree / mesh {v['tree_bytes'] / m['bytes'][0]:.1f}), "
+                     f"all Mitsuba keeps {m['bytes'][1]} bytes")
+    for line in lines:
+        print(line)
+    return table, lines
+
+
+def cad_section(res: int, spp: int, repeats: int) -> tuple[list, list]:
+    """The CAD row measured and printed, or the line saying why it is skipped."""
+    if not cad_available():
+        print(CAD_SKIP)
+        return [], [CAD_SKIP]
+    return cad_report(cad_row(res, spp, repeats))
+
+
+def run_cad(args) -> int:
+    """`bench --cad`: the CAD row alone."""
+    import mitsuba as mi
+
+    res, spp, rep = args.res, args.spp, args.repeats
+    print(f"vecsurf bench --cad: {mi.variant()}, path depth 3, {res}x{res}, {spp} spp, "
+          f"median of {rep}; {machine()}", flush=True)
+    table, lines = cad_section(res, spp, rep)
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write(f"Measured by `python -m vecsurf bench --cad` ({mi.variant()}, path depth 3, "
+                    f"{res}x{res}, {spp} spp, median of {rep} after a warm-up, the three scenes "
+                    f"in turns; {machine()}).\n\n")
+            _write_table(f, table)
+            f.write("\n" + _bullets(lines))
+    return 0
+
+
+def _write_table(f, rows) -> None:
+    f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
+    for name, ta, tb, r in rows:
+        f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
+
+
+def _bullets(lines) -> str:
+    return "\n".join(f"- {l[0].upper() + l[1:]}." for l in lines) + "\n"
+
+
 def run(args) -> int:
     import mitsuba as mi
 
@@ -298,6 +482,8 @@ def run(args) -> int:
     if getattr(args, "stages", False):
         from vecsurf import stages
         return stages.run(args)
+    if getattr(args, "cad", False):
+        return run_cad(args)
     res, spp, rep = args.res, args.spp, args.repeats
     rows, floors = [], []
 
@@ -371,17 +557,19 @@ def run(args) -> int:
                  f"{tree_stats(scene16.shapes()[0])['tree_shared_by']:.0f} shapes); "
                  f"exponential shell: load {t_shell:.2f} s")
     print(lines[-1])
+    print()
+    cad_table, cad_lines = cad_section(res, spp, rep)
+    rows += cad_table
+    lines += cad_lines
     if args.output:
         with open(args.output, "w") as f:
             f.write(f"Measured by `python -m vecsurf bench` ({mi.variant()}, path depth 3, "
                     f"{res}x{res}, {spp} spp, median of {rep} after a warm-up; {machine()}).\n\n")
-            f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
-            for name, ta, tb, r in rows:
-                f.write(f"| {name} | {ta:.3f} | {tb:.3f} | {r:.2f} |\n")
+            _write_table(f, rows)
             f.write("\nThe same renders with `traversal_only` (every ray walks the tree, every "
                     "domain reports no hit: the floor of the walk):\n\n"
                     "| comparison | walk alone (s) | ratio |\n|---|---|---|\n")
             for name, tf, r in floors:
                 f.write(f"| {name} | {tf:.3f} | {r:.2f} |\n")
-            f.write("\n" + "\n".join(f"- {l[0].upper() + l[1:]}." for l in lines) + "\n")
+            f.write("\n" + _bullets(lines))
     return 0

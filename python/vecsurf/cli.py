@@ -300,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: where a frame's time goes (walk, iteration, Embree, the JIT kernel, "
                    "the rest), vector sphere and torus against the built-in sphere and a mesh; "
                    "needs Linux perf")
+    s.add_argument("--cad", action="store_true",
+                   help="instead: only the CAD row (the last of the full bench): a 55-face part "
+                   "with B-spline faces against Open CASCADE's meshes at chord errors 1e-3 and "
+                   "1e-4 of its diagonal; render time, memory, import and load; needs the cad extra")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser(
