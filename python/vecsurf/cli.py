@@ -312,10 +312,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="For every catalog surface (pinch points, crossing sheets, cusps, apices, "
         "poles, minimal and one-sided surfaces), random rays against a fine mesh made by numpy "
         "and polished by Newton in float64. A hole: a firm truth hit (|cos| >= 0.05) that the "
-        "shape misses or hits farther by more than 1e-4 of the diagonal. Exit status 1 if any.")
+        "shape misses or hits farther by more than 1e-4 of the diagonal. With the cad extra, "
+        "also CAD parts imported from STEP, against Open CASCADE's mesh of them. Exit status 1 "
+        "if any.")
     s.add_argument("--rays", type=_count(1), default=30_000, help="rays per catalog surface (default: 30000)")
     s.add_argument("--mesh-res", type=_count(16), default=1000, help="mesh cells per side (default: 1000)")
     s.add_argument("--only", nargs="*", help="catalog names (default: all; none with --random alone)")
+    s.add_argument("--parts", action="store_true",
+                   help="only the CAD parts (filleted_box, plate_with_holes, bottle, revolved_profile, "
+                   "lofted_solid; with --only, its names too): each written to STEP, imported and "
+                   "hunted against Open CASCADE's mesh at 1e-5 of its diagonal; needs the cad extra "
+                   "(the default run holds them when it is installed)")
     s.add_argument("--random", type=_count(0), default=0,
                    help="also this many random smooth surfaces, 2 000 rays each against 700 x 700 meshes")
     s.add_argument("--seed", type=_count(0), default=0)

@@ -7,8 +7,12 @@ that the shape misses, or hits farther than the truth by more than FAR_TOL of
 the bounding box's diagonal (a farther root: the wrong sheet). A hit *off the
 surface* is one whose point lies farther than FAR_TOL of the diagonal from F.
 
+CAD parts (the test parts of `cad_parts`, with the cad extra) are hunted
+against Open CASCADE's own mesh of them instead (`hunt_part`).
+
 `python -m vecsurf holes` runs the whole catalog (`--rays`, `--only NAME`,
-`--random N` for random smooth surfaces); the tests run a subset.
+`--parts` for the CAD parts alone, `--random N` for random smooth surfaces);
+the tests run a subset.
 """
 
 from __future__ import annotations
@@ -319,6 +323,67 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
 
 
 # ---------------------------------------------------------------------------
+#  CAD parts (the cad extra): trimmed faces against Open CASCADE's mesh
+# ---------------------------------------------------------------------------
+
+#: The test parts of vecsurf.cad_parts, hunted when Open CASCADE is installed
+PARTS = ("filleted_box", "plate_with_holes", "bottle", "revolved_profile", "lofted_solid")
+
+#: Open CASCADE's chord error of the truth mesh, a fraction of the part's diagonal
+PART_DEFLECTION = 1e-5
+
+PARTS_SKIP = "CAD parts skipped: the cad extra is not installed: pip install .[cad]"
+
+
+def hunt_part(name: str, rays: int = 30_000, seed: int = 0, keep: int = 5,
+              deflection: float = PART_DEFLECTION) -> HuntResult:
+    """The hunt on a test part of vecsurf.cad_parts, written to STEP and
+    imported as a user would, against Open CASCADE's mesh of the same STEP
+    file. No polishing: the mesh's chord error (1e-5 of the diagonal) is
+    well inside the tolerance. A hole is a ray that the mesh hits at
+    |cos| >= COS_FIRM and the part misses; a hit off the surface is one of
+    those rays that both hit whose hits lie farther apart along the mesh's
+    normal than FAR_TOL of the diagonal (along the ray the mesh's error grows
+    as 1 / |cos|). `farther` stays 0: a farther sheet is off the surface."""
+    import tempfile
+
+    import mitsuba as mi
+
+    from . import cad, cad_parts
+    from .bench import tree_stats, triangle_mesh
+    from .truth import trace
+
+    with tempfile.TemporaryDirectory() as tmp:
+        step = cad_parts.write_step(cad_parts.build(name), f"{tmp}/{name}.step")
+        vsp = cad.import_step(step, f"{tmp}/{name}.vsp")
+        V, T, _ = cad_parts.reference_mesh(step, deflection)
+        lo, hi = V.min(0), V.max(0)
+        diag = float(np.linalg.norm(hi - lo))
+        res = HuntResult(name, rays)
+        t0 = time.perf_counter()
+        scene = mi.load_dict({"type": "scene", "s": {"type": "vectorsurface", "filename": str(vsp)}})
+        res.load_seconds = time.perf_counter() - t0
+    res.tree_mb = tree_stats(scene.shapes()[0]).get("tree_memory", 0.0) / 2**20
+    mesh_scene = mi.load_dict({"type": "scene", "m": triangle_mesh(V, T, name="truth")})
+    o, d = random_rays(rays, lo, hi, np.random.default_rng(seed))
+    mv, mt, mn, _, _ = trace(mesh_scene, o, d)
+    cos = np.abs(np.sum(d.astype(np.float64) * mn, axis=1))
+    firm = mv & (cos >= COS_FIRM)
+    sv, st, _, _, _ = trace(scene, o, d)
+    miss = firm & ~sv
+    both = firm & sv
+    gap = np.zeros(rays)
+    gap[both] = np.abs(st[both] - mt[both]) * cos[both]  # not where t is inf (a miss)
+    off = both & (gap > FAR_TOL * diag)
+    res.firm, res.misses = int(firm.sum()), int(miss.sum())
+    res.holes, res.off_surface = res.misses, int(off.sum())
+    bad = np.flatnonzero(miss | off)[:keep]
+    res.worst = [(o[i].tolist(), d[i].tolist(), float(mt[i]), float(st[i]) if sv[i] else None)
+                 for i in bad]
+    return res
+
+
+# ---------------------------------------------------------------------------
 #  Random smooth surfaces (the fuzz's smooth part)
 # ---------------------------------------------------------------------------
 
@@ -360,15 +425,28 @@ def degenerate(shape: dict) -> bool:
 
 def run(args) -> int:
     """`python -m vecsurf holes`: the whole catalog, then --random surfaces."""
-    names = list(CATALOG) + list(PATCH_CATALOG) if args.only is None else args.only
+    from .bench import cad_available
+
+    occ = cad_available()
+    parts_only = getattr(args, "parts", False)
+    if args.only is None and not parts_only:
+        names = list(CATALOG) + list(PATCH_CATALOG) + (list(PARTS) if occ else [])
+        if not occ:
+            print(PARTS_SKIP, flush=True)
+    else:
+        names = list(args.only or []) + [p for p in PARTS if parts_only and p not in (args.only or [])]
     for name in names:
-        if name not in CATALOG and name not in PATCH_CATALOG:
+        if name not in CATALOG and name not in PATCH_CATALOG and name not in PARTS:
             raise SystemExit(f"vecsurf holes: --only: no catalog surface named '{name}' "
-                             f"(known: {', '.join(CATALOG)})")
+                             f"(known: {', '.join([*CATALOG, *PATCH_CATALOG, *PARTS])})")
+    if not occ and any(name in PARTS for name in names):
+        raise SystemExit("vecsurf holes: the CAD parts need the cad extra: pip install .[cad]")
     total = 0
     rows = []
     for name in names:
-        if name in PATCH_CATALOG:
+        if name in PARTS:
+            r = hunt_part(name, args.rays, args.seed)
+        elif name in PATCH_CATALOG:
             r = hunt_patches(name, PATCH_CATALOG[name](), args.rays, max(args.mesh_res // 3, 16), args.seed)
         else:
             r = hunt(name, CATALOG[name], args.rays, args.mesh_res, args.seed)
