@@ -12,6 +12,7 @@
 #include "trace/figure_interaction.h"
 #include "trace/hit_encoding.h"
 #include "sampling/silhouette.h"
+#include "sampling/solid_angle.h"
 #include "tree/surface_bounds.h"
 #include "tree/tree_cache.h"
 #include "surfaces/surface_properties.h"
@@ -139,6 +140,14 @@ where it cannot decide), so that the hit is the nearest root on any C^1 surface
    - For benchmarks: fill every field of the interaction (``dp_du``, ``dp_dv``,
      ``dn_du``, ``dn_dv`` from second derivatives) whatever the ray flags ask for.
      Normally only what they ask for is computed. (Default: |false|)
+
+ * - emitter_sampling
+   - |string|
+   - With an area emitter inside the shape: how directions towards it are sampled.
+     ``solid_angle``: by the solid angle its parts subtend from the shading point (a
+     quadtree of parameter cells walked by importance, exact density; see
+     ``sampling/solid_angle.h``). ``area``: Mitsuba's conversion of positions sampled
+     by area. A CAD part samples by area. (Default: ``solid_angle``)
 
  * - traversal_only
    - |bool|
@@ -283,6 +292,11 @@ public:
         m_options.flip_normals = props.get<bool>("flip_normals", false);
         m_options.compute_all = props.get<bool>("compute_all", false);
         m_traversal_only = props.get<bool>("traversal_only", false);
+        std::string emitter_sampling = props.get<std::string>("emitter_sampling", "solid_angle");
+        if (emitter_sampling != "solid_angle" && emitter_sampling != "area")
+            Throw("vectorsurface: parameter 'emitter_sampling' is \"%s\": give \"solid_angle\" "
+                  "(the default) or \"area\"", emitter_sampling);
+        m_sample_solid_angle = emitter_sampling == "solid_angle";
         m_figure = read_figure(props, "vectorsurface");
         for (double c : m_figure.constant_values()) m_constants.push_back(Float((ScalarFloat) c));
         for (Float &c : m_constants) dr::make_opaque(c);  // an edit must not recompile kernels
@@ -381,6 +395,8 @@ public:
         m_interaction.upload(surfaces);
         m_area_sampler.build(m_area_cells);  // positions of an emitter, interior silhouettes
         m_silhouettes.upload(surfaces, m_interaction, m_area_sampler);
+        if (this->is_emitter() && m_sample_solid_angle)  // directions by solid angle (solid_angle.h)
+            m_solid_angle.build(surfaces, m_options.flip_normals);
         upload_face_colors();
         m_discontinuity_types = m_silhouettes.types();
         m_shape_type = m_silhouettes.projection_type();
@@ -611,6 +627,45 @@ public:
         ps.pdf = m_area_sampler.density(cell_pmf, q, J.fu, J.fv);
         ps.delta = false;
         return ps;
+    }
+
+    /// A point by the solid angle its part of the figure subtends from it.p
+    /// (solid_angle.h); area sampling where the figure has trims.
+    DirectionSample3f sample_direction(const Interaction3f &it, const Point2f &sample,
+                                       Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        if (!m_solid_angle.enabled()) return Base::sample_direction(it, sample, active);
+        auto [q, prob] = m_solid_angle.sample(m_interaction, dr::detach(it.p), sample, active);
+        WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, theta(), active);
+        Vector3f N = m_interaction.normal_direction(q.u, q.v, q.surface, q.R, J, theta(), active);
+        DirectionSample3f ds = dr::zeros<DirectionSample3f>();
+        ds.p = J.p;
+        ds.n = Normal3f(N * dr::rcp(dr::norm(N)));
+        if (m_options.flip_normals)
+            ds.n = -ds.n;
+        ds.uv = m_interaction.to_uv(q.u, q.v, q.surface, q.R);
+        ds.time = it.time;
+        ds.delta = false;
+        ds.d = ds.p - it.p;
+        Float dist2 = dr::squared_norm(ds.d);
+        ds.dist = dr::sqrt(dist2);
+        ds.d *= dr::rcp(ds.dist);
+        Float cos = dr::abs_dot(ds.d, ds.n);
+        Float density = m_solid_angle.density(prob, q, J.fu, J.fv);
+        ds.pdf = dr::select(active && cos > 0.f, density * dist2 / cos, 0.f);
+        return ds;
+    }
+
+    Float pdf_direction(const Interaction3f &it, const DirectionSample3f &ds,
+                        Mask active) const override {
+        MI_MASK_ARGUMENT(active);
+        if (!m_solid_angle.enabled()) return Base::pdf_direction(it, ds, active);
+        ParameterPoint q = m_interaction.from_uv(ds.uv, active);
+        Float prob = m_solid_angle.probability(dr::detach(it.p), q, active);
+        WorldJets J = m_interaction.template world_jets<1>(q.u, q.v, q.surface, theta(), active);
+        Float cos = dr::abs_dot(ds.d, ds.n);
+        Float density = m_solid_angle.density(prob, q, J.fu, J.fv);
+        return dr::select(active && cos > 0.f, density * dr::squared_norm(ds.p - it.p) / cos, 0.f);
     }
 
     /// Reads ps.uv, which the interaction always fills.
@@ -1010,6 +1065,8 @@ private:
     DynamicBuffer<Float> m_face_rgb, m_face_coeff;  ///< a part's face colours, per surface
     vecsurf::AreaCells m_area_cells;
     AreaSampler<Float, Spectrum> m_area_sampler;  ///< the parameter cells by area
+    SolidAngleSampler<Float, Spectrum> m_solid_angle;  ///< an emitter's cells by solid angle
+    bool m_sample_solid_angle = true;  ///< emitter_sampling
     Silhouettes m_silhouettes;  ///< what the projective integrators sample
     double m_min_distance_used = 0;
     bool m_explicit_min_distance = false;

@@ -6,11 +6,14 @@ user would (`vecsurf.cad.import_step`), then rendered by vectorsurface.
   deflection of 1e-5 of the part's diagonal): no holes where the mesh is hit at
   |cos| >= 0.05, and every hit within 1e-4 of the diagonal of the mesh's
   (measured along the normal: the mesh's own chord error grows as 1 / |cos|
-  along the ray);
+  along the ray), away from the 2e-5 of the diagonal next to a face's
+  boundary where the mesh itself is off (the shared-edge test covers those);
 - 10 000 rays aimed at points of the edges that two faces share, from the side
   of each face: every one hits;
 - the trimmed area against BRepGProp's, normals out of the solid.
 """
+
+import zlib
 
 import numpy as np
 import pytest
@@ -38,7 +41,7 @@ def parts(tmp_path_factory):
         step = cad_parts.write_step(shape, root / f"{name}.step")
         vsp = cad.import_step(step, root / f"{name}.vsp")
         faces = [f.shape for f in cad.step_faces(step)]
-        out[name] = dict(step=step, vsp=vsp, faces=faces, diagonal=cad.faces_diagonal(faces))
+        out[name] = dict(step=step, vsp=vsp, faces=faces, diagonal=cad.faces_diagonal(faces), shape=shape)
     return out
 
 
@@ -64,34 +67,82 @@ def random_rays(lo, hi, n, rng):
     return o, target - o
 
 
-def trace(scene, o, d):
+def trace(scene, o, d, prim=False):
     si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*o.astype(np.float32)), mi.Vector3f(*d.astype(np.float32))))
-    return np.array(si.is_valid()), np.array(si.t), np.array(si.p), np.array(si.n)
+    out = (np.array(si.is_valid()), np.array(si.t), np.array(si.p), np.array(si.n))
+    return out + (np.array(si.prim_index),) if prim else out
+
+
+def boundary_distance(V, T, F, triangles, points):
+    """Distance from each point (3, n) to the boundary of its face's mesh
+    (the edges one triangle of the face uses), the face being that of the
+    mesh triangle the point lies on."""
+    out = np.full(points.shape[1], np.inf)
+    for f in np.unique(F[triangles]):
+        tri = T[F == f]
+        edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+        uniq, count = np.unique(edges, axis=0, return_counts=True)
+        a, b = V[uniq[count == 1, 0]], V[uniq[count == 1, 1]]
+        e = b - a
+        ee = np.maximum(np.sum(e * e, axis=1), 1e-300)
+        sel = np.nonzero(F[triangles] == f)[0]
+        for chunk in np.array_split(sel, max(1, len(sel) * len(a) // 2_000_000)):
+            p = points[:, chunk].T[:, None, :]
+            s = np.clip(np.sum((p - a) * e, axis=2) / ee, 0, 1)
+            out[chunk] = np.sqrt(np.min(np.sum((p - a - s[..., None] * e) ** 2, axis=2), axis=1))
+    return out
 
 
 @pytest.mark.parametrize("name", PARTS)
 def test_part_against_fine_tessellation(parts, name):
     info = parts[name]
     diag = info["diagonal"]
-    V, T, _ = cad_parts.reference_mesh(info["step"], 1e-5)
+    deflection = 1e-5
+    V, T, F = cad_parts.reference_mesh(info["step"], deflection)
     lo, hi = V.min(axis=0), V.max(axis=0)
-    o, d = random_rays(lo, hi, RAYS, np.random.default_rng(hash(name) % 2**32))
-    hit_m, t_m, p_m, n_m = trace(mesh_scene(V, T), o, d)
+    o, d = random_rays(lo, hi, RAYS, np.random.default_rng(zlib.crc32(name.encode())))
+    hit_m, t_m, p_m, n_m, tri = trace(mesh_scene(V, T), o, d, prim=True)
     hit_v, t_v, p_v, n_v = trace(scene_of(info), o, d)
     unit = d / np.linalg.norm(d, axis=0)
     cos_m = np.abs(np.sum(n_m * unit, axis=0))
-    clear = hit_m & (cos_m >= 0.05)
-    holes = clear & ~hit_v
+    # Where the mesh's face ends it is off by its own chord error (a plane's
+    # mesh covers a sliver of each hole's inscribed polygon): a ray that hits
+    # the mesh within twice the deflection of its face's boundary is no truth
+    near_edge = np.zeros(RAYS, dtype=bool)
+    near_edge[hit_m] = boundary_distance(V, T, F, tri[hit_m], p_m[:, hit_m]) < 2 * deflection * diag
+    clear = hit_m & (cos_m >= 0.05) & ~near_edge
+    assert near_edge.mean() < 0.01
     assert clear.sum() > 0.2 * RAYS
+    holes = clear & ~hit_v
     assert holes.sum() == 0, f"{name}: {holes.sum()} holes of {clear.sum()} rays"
     # Same hit, to the mesh's accuracy along the normal
     both = clear & hit_v
-    gap = np.abs(t_v - t_m)[both] * np.linalg.norm(d, axis=0)[both] * cos_m[both]
-    far = gap > 1e-4 * diag
-    assert far.sum() == 0, f"{name}: {far.sum()} hits off the mesh's by up to {gap.max() / diag:.2e} of the diagonal"
+    gap = np.zeros(RAYS)
+    gap[both] = np.abs(t_v - t_m)[both] * np.linalg.norm(d, axis=0)[both] * cos_m[both]
+    far = both & (gap > 1e-4 * diag)
+    # A vector hit nearer than the mesh's is right where Open CASCADE puts it on
+    # the solid, within the faces' tolerance (the zone that closes the edges):
+    # there the mesh has a gap or runs short of an edge
+    tolerance = max(f.tolerance for f in cad.read_part(info["vsp"]).faces)
+    checked = [k for k in np.nonzero(far & (t_v < t_m))[0]
+               if occ_distance(info["shape"], p_v[:, k]) <= tolerance + 1e-6 * diag]
+    far[checked] = False
+    assert far.sum() == 0, (f"{name}: {far.sum()} hits off the mesh's by up to "
+                            f"{gap[far].max() / diag:.2e} of the diagonal")
     # Normals out of the solid, as the mesh's (wound outwards)
-    agree = np.sum(n_v * n_m, axis=0)[both]
+    agree = np.sum(n_v * n_m, axis=0)[both & ~far]
     assert np.mean(agree > 0.9) > 0.999
+
+
+def occ_distance(shape, p):
+    """Open CASCADE's distance from the point p to the solid's boundary."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeVertex
+    from OCP.BRepExtrema import BRepExtrema_DistShapeShape
+    from OCP.gp import gp_Pnt
+
+    d = BRepExtrema_DistShapeShape(BRepBuilderAPI_MakeVertex(gp_Pnt(*map(float, p))).Vertex(), shape)
+    d.Perform()
+    return d.Value()
 
 
 def shared_edge_points(faces, n, rng):

@@ -290,6 +290,16 @@ inline AreaCells integrate_cell_areas(const std::vector<Surface> &surfaces, int 
 
 NAMESPACE_BEGIN(mitsuba)
 
+/// Density by area at F(u, v) (F_u, F_v there) of a point uniform in a cell of
+/// probability `prob`, the parameter rectangle cut into C x C cells: the
+/// probability spread over the cell's (u, v), divided by |F_u x F_v|. At a
+/// pole the element vanishes: no finite density, and no sample lands there.
+template <typename Float, typename Vector3f, typename ParameterPoint>
+Float cell_density(const Float &prob, const ParameterPoint &q, const Vector3f &fu, const Vector3f &fv, int C) {
+    Float jacobian = dr::norm(dr::cross(fu, fv)) * q.R.su * q.R.sv * (1.f / (float) (C * C));
+    return dr::select(jacobian > 0.f, prob / jacobian, 0.f);
+}
+
 /// Parameter points sampled by area from the table of cells (see the top).
 template <typename Float, typename Spectrum> class AreaSampler {
 public:
@@ -369,14 +379,10 @@ public:
         return m_distr.eval_pmf_normalized(std::get<0>(cell_of(q)), active);
     }
 
-    /// Density by area at F(u, v) (F_u, F_v there): the cell's probability
-    /// spread uniformly over its (u, v) rectangle, divided by |F_u x F_v|.
+    /// Density by area at F(u, v) (F_u, F_v there) for q's cell probability.
     Float density(const Float &cell_pmf, const ParameterPoint &q, const Vector3f &fu,
                   const Vector3f &fv) const {
-        ScalarFloat inv_cells = 1.f / (ScalarFloat) (m_per_side * m_per_side);
-        Float jacobian = dr::norm(dr::cross(fu, fv)) * q.R.su * q.R.sv * inv_cells;
-        // At a pole the element vanishes: no finite density, and no sample lands there
-        return dr::select(jacobian > 0.f, cell_pmf / jacobian, 0.f);
+        return cell_density(cell_pmf, q, fu, fv, m_per_side);
     }
 
 private:

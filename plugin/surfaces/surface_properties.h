@@ -33,7 +33,7 @@ inline bool vecsurf_reserved(std::string_view name) {
         "silhouette_sampling_weight",
         // vectorsurface's classification tree
         "gamma", "min_distance", "max_depth", "neighbors", "split", "max_normal_angle",
-        "max_samples", "accuracy_source", "compute_all", "traversal_only",
+        "max_samples", "accuracy_source", "compute_all", "traversal_only", "emitter_sampling",
         // vectormesh's tessellation
         "u_res", "v_res", "chord_error", "max_triangles"
     };

@@ -226,7 +226,12 @@ public:
     Hit intersect_piece(const PreparedRay &pr, const Piece &pc, const Box &box,
                         bool any_hit = false, bool defer = false) const {
         Hit h = nearest_root(pr, pc, box, any_hit, defer);
-        if (!pc.trimmed || !h.valid() || m_s[pc.surface].in_trim(h.u, h.v)) return h;
+        const Surface &S = m_s[pc.surface];
+        if (!S.trim || !h.valid()) return h;
+        // A piece wholly inside the trim vouches for roots on its rectangle
+        // only: Newton may have run to a root elsewhere on the surface
+        if (!pc.trimmed && in_rect(pc, h.u_unwrapped, h.v_unwrapped)) return h;
+        if (S.in_trim(h.u, h.v)) return h;
         VECSURF_COUNT(trimmed_away);
         Hit r;
         RectCertificate whole = certify_piece(pr, pc);

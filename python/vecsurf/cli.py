@@ -85,7 +85,7 @@ def cmd_render(args) -> int:
     arr = np.array(image)
     t_render = time.perf_counter() - t0
     bad = int(np.count_nonzero(~np.isfinite(arr)))
-    exr, png = write_images(image, Path(args.output))
+    exr, png = write_images(image, Path(args.output or Path(scene_path).stem + ".exr"))
     print(f"load {t_load:.2f} s, render {t_render:.2f} s -> {exr}, {png}")
     if bad:
         print(f"vecsurf: warning: {bad} non-finite pixel values", file=sys.stderr)
@@ -255,9 +255,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "gamma or min_distance gets them from the scene's sensors: L_min the "
                        "closest sensor's distance to its bounding box, gamma the angle of one "
                        "pixel (see docs/scene-accuracy.md).")
-    s.add_argument("scene", nargs="?", help="scene XML (default: the bundled torus scene)")
-    s.add_argument("-o", "--output", default="torus.exr",
-                   help="output file; the PNG is written beside it (default: torus.exr)")
+    s.add_argument("scene", nargs="?", help="scene XML or STEP file (default: the bundled torus scene)")
+    s.add_argument("-o", "--output",
+                   help="output file; the PNG is written beside it (default: the scene's name "
+                        "with .exr, in the current folder: torus.exr for the bundled scene)")
     s.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
     s.add_argument("--spp", type=int, help="samples per pixel (sets the scene's $spp)")
     s.add_argument("--res", type=int, nargs=2, metavar=("W", "H"),
