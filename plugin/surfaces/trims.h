@@ -40,7 +40,6 @@ public:
         m_uv.insert(m_uv.end(), uv.begin(), uv.begin() + 2 * n);
         for (size_t i = 0; i < n; ++i) m_next.push_back((uint32_t) (i + 1 < n ? first + i + 1 : first));
     }
-    size_t loop_count() const { return m_loops.size(); }
     size_t edge_count() const { return m_uv.size() / 2; }
 
     /// Build the grid over [u_min, u_max] x [v_min, v_max] (the face's range,
@@ -154,27 +153,6 @@ public:
         return centre;
     }
 
-    /// The area of the region met with [u0, u1] x [v0, v1], in parameters
-    /// (each loop clipped to the rectangle, counted with the sign its nesting
-    /// gives it under the even-odd rule), and its centroid.
-    double clipped_area(double u0, double u1, double v0, double v1, double &cu, double &cv) const {
-        if (m_depth.size() != m_loops.size()) nesting();
-        double area = 0, mu = 0, mv = 0;
-        std::vector<double> poly, tmp;
-        for (size_t l = 0; l < m_loops.size(); ++l) {
-            poly.assign(m_uv.begin() + 2 * m_loops[l].first, m_uv.begin() + 2 * m_loops[l].second);
-            clip(poly, tmp, 0, u0, true);  clip(poly, tmp, 0, u1, false);
-            clip(poly, tmp, 1, v0, true);  clip(poly, tmp, 1, v1, false);
-            double a = 0, x = 0, y = 0;
-            polygon_moments(poly, a, x, y);
-            double sign = (m_orientation[l] > 0 ? 1.0 : -1.0) * (m_depth[l] % 2 ? -1.0 : 1.0);
-            area += sign * a; mu += sign * x; mv += sign * y;
-        }
-        cu = area != 0 ? mu / area : 0.5 * (u0 + u1);
-        cv = area != 0 ? mv / area : 0.5 * (v0 + v1);
-        return area;
-    }
-
     /// The edges that meet [u0, u1] x [v0, v1] (at most `cap` of them, in
     /// `edges`; the count is exact up to cap + 1), for the area table's
     /// decomposition of a cell (area_sampling.h).
@@ -249,60 +227,6 @@ private:
         return true;
     }
 
-    /// Sutherland-Hodgman against one side: keep x[axis] >= c (lower) or <= c.
-    static void clip(std::vector<double> &poly, std::vector<double> &out, int axis, double c, bool lower) {
-        out.clear();
-        size_t n = poly.size() / 2;
-        auto in = [&](size_t i) { double x = poly[2 * i + axis]; return lower ? x >= c : x <= c; };
-        for (size_t i = 0; i < n; ++i) {
-            size_t j = (i + 1) % n;
-            bool a = in(i), b = in(j);
-            if (a) { out.push_back(poly[2 * i]); out.push_back(poly[2 * i + 1]); }
-            if (a != b) {
-                double s = (c - poly[2 * i + axis]) / (poly[2 * j + axis] - poly[2 * i + axis]);
-                out.push_back(poly[2 * i] + s * (poly[2 * j] - poly[2 * i]));
-                out.push_back(poly[2 * i + 1] + s * (poly[2 * j + 1] - poly[2 * i + 1]));
-            }
-        }
-        poly.swap(out);
-    }
-
-    /// Signed area and first moments (area times centroid) of a polygon.
-    static void polygon_moments(const std::vector<double> &p, double &a, double &x, double &y) {
-        a = x = y = 0;
-        size_t n = p.size() / 2;
-        for (size_t i = 0; i < n; ++i) {
-            size_t j = (i + 1) % n;
-            double cr = p[2 * i] * p[2 * j + 1] - p[2 * j] * p[2 * i + 1];
-            a += 0.5 * cr;
-            x += (p[2 * i] + p[2 * j]) * cr / 6.0;
-            y += (p[2 * i + 1] + p[2 * j + 1]) * cr / 6.0;
-        }
-    }
-
-    /// Each loop's orientation and how many other loops hold it.
-    void nesting() const {
-        m_depth.assign(m_loops.size(), 0);
-        m_orientation.assign(m_loops.size(), 1);
-        for (size_t l = 0; l < m_loops.size(); ++l) {
-            std::vector<double> p(m_uv.begin() + 2 * m_loops[l].first, m_uv.begin() + 2 * m_loops[l].second);
-            double a, x, y;
-            polygon_moments(p, a, x, y);
-            m_orientation[l] = a >= 0 ? 1 : -1;
-            double pu = p[0], pv = p[1];
-            for (size_t o = 0; o < m_loops.size(); ++o) {
-                if (o == l) continue;
-                bool in = false;
-                for (size_t i = m_loops[o].first; i < m_loops[o].second; ++i) {
-                    size_t j = i + 1 == m_loops[o].second ? m_loops[o].first : i + 1;
-                    double au = m_uv[2 * i], av = m_uv[2 * i + 1], bu = m_uv[2 * j], bv = m_uv[2 * j + 1];
-                    if ((av > pv) != (bv > pv) && pu < au + (pv - av) * (bu - au) / (bv - av)) in = !in;
-                }
-                m_depth[l] += in;
-            }
-        }
-    }
-
     std::vector<double> m_uv;
     std::vector<std::pair<size_t, size_t>> m_loops;  ///< vertex ranges
     std::vector<uint32_t> m_next;                    ///< each vertex's successor in its loop
@@ -310,7 +234,6 @@ private:
     int m_n = 1;
     std::vector<uint32_t> m_cell_begin, m_cell_edges, m_row_begin, m_row_edges;
     std::vector<uint8_t> m_state;
-    mutable std::vector<int> m_depth, m_orientation;
 };
 
 } // namespace vecsurf

@@ -276,11 +276,6 @@ public:
     /// grid step of it (and the trim's tolerance beyond) lies outside the
     /// face's region, so no domain needs it.
     bool absent(size_t i) const { return !m_absent.empty() && m_absent[i]; }
-    size_t present_count() const {
-        size_t c = 0;
-        for (uint8_t a : m_absent) c += a;
-        return (size_t) m_samples - c;
-    }
 
     Vec3 sample_pos(uint32_t i) const {
         return { m_pos[3 * (size_t) i], m_pos[3 * (size_t) i + 1], m_pos[3 * (size_t) i + 2] };
