@@ -397,6 +397,110 @@ def test_loops_lie_on_the_boundary_edges(imported, name):
                                               f"{ff.face.tolerance:.3g})")
 
 
+def _nearest_on_polygons(loops, q):
+    """For points q (K, 2): the nearest point of the closed polygons' edges."""
+    a = np.concatenate(loops)
+    b = np.concatenate([np.roll(loop, -1, axis=0) for loop in loops])
+    e = b - a
+    ee = np.maximum(np.sum(e * e, axis=1), 1e-300)
+    s = np.clip(np.einsum("kij,ij->ki", q[:, None, :] - a, e) / ee, 0.0, 1.0)
+    p = a + s[..., None] * e
+    return p[np.arange(len(q)), np.argmin(np.sum((q[:, None, :] - p) ** 2, axis=2), axis=1)]
+
+
+def swept_faces_with_holes():
+    """A wavy B-spline wall extruded, and a B-spline vase revolved, each with a
+    round hole cut through: curved pcurves (intersections) on extrusion and
+    revolution faces."""
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepAlgoAPI import BRepAlgoAPI_Cut
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCylinder, BRepPrimAPI_MakePrism, BRepPrimAPI_MakeRevol
+    from OCP.TopoDS import TopoDS_Compound
+    from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir, gp_Pnt, gp_Vec
+
+    wall = cad_parts._interpolated_edge([(x, 0, 0.6 * math.sin(x)) for x in np.linspace(0, 6, 9)])
+    prism = BRepPrimAPI_MakePrism(wall, gp_Vec(0, 5, 0)).Shape()
+    hole = BRepPrimAPI_MakeCylinder(gp_Ax2(gp_Pnt(3, 2.5, -3), gp_Dir(0, 0, 1)), 1.2, 6).Shape()
+    vase = cad_parts._interpolated_edge([(1 + 0.3 * math.sin(2 * z), 0, z) for z in np.linspace(0, 4, 7)])
+    turned = BRepPrimAPI_MakeRevol(vase, gp_Ax1(gp_Pnt(0, 0, 0), gp_Dir(0, 0, 1)), 2 * math.pi).Shape()
+    bore = BRepPrimAPI_MakeCylinder(gp_Ax2(gp_Pnt(-3, 0, 2), gp_Dir(1, 0, 0)), 0.5, 6).Shape()
+    compound = TopoDS_Compound()
+    builder = BRep_Builder()
+    builder.MakeCompound(compound)
+    builder.Add(compound, BRepAlgoAPI_Cut(prism, hole).Shape())
+    builder.Add(compound, BRepAlgoAPI_Cut(turned, bore).Shape())
+    return compound
+
+
+def flattening_error(part, rng) -> tuple[float, int, float]:
+    """The certified flattening (cad._flatten_arcs) by direct evaluation: the
+    largest distance in space from points of every curved pcurve, mapped through
+    Open CASCADE's surface, to the polygon's nearest point mapped likewise, and
+    from points of the polygons' edges to the pcurves they flatten; how many
+    points; the bound."""
+    from OCP.BRepAdaptor import BRepAdaptor_Curve2d, BRepAdaptor_Surface
+    from OCP.Geom2dAPI import Geom2dAPI_ProjectPointOnCurve
+    from OCP.GeomAbs import GeomAbs_Line
+    from OCP.TopAbs import TopAbs_EDGE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+    from OCP.gp import gp_Pnt2d
+
+    bound = cad.FLATTENING * part.diagonal * (1 + 1e-6) + 1e-12 * part.diagonal
+    worst, checked = 0.0, 0
+    for face in part.faces:
+        surface = BRepAdaptor_Surface(face.shape)
+
+        def space(uv):
+            return np.array([surface.Value(float(u), float(v)).Coord() for u, v in uv])
+
+        loops = face.loops
+        if face.mirrored:
+            s = face.range[0] + face.range[1]
+            loops = [np.column_stack([s - loop[:, 0], loop[:, 1]]) for loop in loops]
+        curves = []
+        explorer = TopExp_Explorer(face.shape, TopAbs_EDGE)
+        while explorer.More():
+            c2d = BRepAdaptor_Curve2d(TopoDS.Edge(explorer.Current()), face.shape)
+            if c2d.GetType() != GeomAbs_Line:
+                curves.append(c2d)
+            explorer.Next()
+        for c2d in curves:
+            ts = c2d.FirstParameter() + rng.random(16) * (c2d.LastParameter() - c2d.FirstParameter())
+            q = np.array([c2d.Value(float(t)).Coord() for t in ts])
+            gap = np.linalg.norm(space(q) - space(_nearest_on_polygons(loops, q)), axis=1)
+            worst, checked = max(worst, float(gap.max())), checked + len(q)
+        # the other way: points along polygon edges, to the nearest pcurve
+        if curves:
+            pts = np.concatenate(loops)
+            nxt = np.concatenate([np.roll(loop, -1, axis=0) for loop in loops])
+            pick = rng.integers(0, len(pts), 16)
+            f = rng.random((16, 1))
+            q = pts[pick] + f * (nxt[pick] - pts[pick])
+            for point in q:
+                best = np.inf
+                for c2d in curves:
+                    proj = Geom2dAPI_ProjectPointOnCurve(gp_Pnt2d(*point), c2d.Curve(),
+                                                         c2d.FirstParameter(), c2d.LastParameter())
+                    if proj.NbPoints():
+                        on = np.array(proj.NearestPoint().Coord())
+                        best = min(best, float(np.linalg.norm(space([point]) - space([on]))))
+                if best < 10 * bound:  # an edge point of a line pcurve has its own exact one
+                    worst, checked = max(worst, best), checked + 1
+    return worst, checked, bound
+
+
+@pytest.mark.parametrize("name", PARTS + ["swept_with_holes"])
+def test_loops_within_the_flattening_bound(imported, name):
+    """Every trim polygon within FLATTENING x the diagonal of its pcurves, in
+    space, on the test parts and on extrusion and revolution faces with holes."""
+    part = (cad.part_from_shape(swept_faces_with_holes(), name) if name == "swept_with_holes"
+            else imported(name)[1])
+    worst, checked, bound = flattening_error(part, np.random.default_rng(RNG_SEED))
+    assert checked >= 16
+    assert worst <= bound, f"{name}: a trim polygon {worst:.3g} from its pcurve (bound {bound:.3g})"
+
+
 @pytest.mark.parametrize("name", PARTS)
 def test_trimmed_area_matches_occ(imported, name):
     shape, part, back, faces = imported(name)

@@ -13,6 +13,7 @@ user would (`vecsurf.cad.import_step`), then rendered by vectorsurface.
 - the trimmed area against BRepGProp's, normals out of the solid.
 """
 
+import math
 import zlib
 
 import numpy as np
@@ -26,7 +27,7 @@ import vecsurf  # noqa: E402,F401
 from vecsurf import cad, cad_parts  # noqa: E402
 
 PARTS = ["filleted_box", "plate_with_holes", "bottle", "revolved_profile", "lofted_solid"]
-RAYS = 30000
+RAYS = 90000  # three times the issue's 30 000: a hunt, not only a check
 EDGE_RAYS = 10000
 
 
@@ -125,7 +126,7 @@ def test_part_against_fine_tessellation(parts, name):
     # there the mesh has a gap or runs short of an edge
     tolerance = max(f.tolerance for f in cad.read_part(info["vsp"]).faces)
     checked = [k for k in np.nonzero(far & (t_v < t_m))[0]
-               if occ_distance(info["shape"], p_v[:, k]) <= tolerance + 1e-6 * diag]
+               if occ_distance(info["shape"], p_v[:, k], info["faces"]) <= tolerance + 1e-6 * diag]
     far[checked] = False
     assert far.sum() == 0, (f"{name}: {far.sum()} hits off the mesh's by up to "
                             f"{gap[far].max() / diag:.2e} of the diagonal")
@@ -134,15 +135,43 @@ def test_part_against_fine_tessellation(parts, name):
     assert np.mean(agree > 0.9) > 0.999
 
 
-def occ_distance(shape, p):
-    """Open CASCADE's distance from the point p to the solid's boundary."""
+def occ_distance(shape, p, faces=()):
+    """Open CASCADE's distance from the point p to the solid's boundary.
+    BRepExtrema projects a point onto a periodic surface in the base period
+    only, so a face that winds more than once round its axis (the bottle's
+    thread) reads as far where its second turn passes: for each of `faces`,
+    the point's projection shifted by whole periods is also classified against
+    the face's own pcurves, and an inside one counts at its distance."""
+    from OCP.BRep import BRep_Tool
     from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeVertex
+    from OCP.BRepClass import BRepClass_FaceClassifier
     from OCP.BRepExtrema import BRepExtrema_DistShapeShape
-    from OCP.gp import gp_Pnt
+    from OCP.BRepTools import BRepTools
+    from OCP.GeomAPI import GeomAPI_ProjectPointOnSurf
+    from OCP.TopAbs import TopAbs_IN, TopAbs_ON
+    from OCP.gp import gp_Pnt, gp_Pnt2d
 
-    d = BRepExtrema_DistShapeShape(BRepBuilderAPI_MakeVertex(gp_Pnt(*map(float, p))).Vertex(), shape)
+    point = gp_Pnt(*map(float, p))
+    d = BRepExtrema_DistShapeShape(BRepBuilderAPI_MakeVertex(point).Vertex(), shape)
     d.Perform()
-    return d.Value()
+    best = d.Value()
+    for face in faces:
+        surface = BRep_Tool.Surface_s(face)
+        if not surface.IsUPeriodic():
+            continue
+        umin, umax, _, _ = BRepTools.UVBounds_s(face)
+        period = surface.UPeriod()
+        if umax - umin <= period:
+            continue
+        proj = GeomAPI_ProjectPointOnSurf(point, surface)
+        if proj.NbPoints() == 0 or proj.LowerDistance() >= best:
+            continue
+        u, v = proj.LowerDistanceParameters()
+        for k in range(math.floor((umin - u) / period), math.ceil((umax - u) / period) + 1):
+            state = BRepClass_FaceClassifier(face, gp_Pnt2d(u + k * period, v), 1e-9).State()
+            if state in (TopAbs_IN, TopAbs_ON):
+                best = min(best, proj.LowerDistance())
+    return best
 
 
 def shared_edge_points(faces, n, rng):

@@ -37,7 +37,7 @@ import numpy as np
 
 #: Bumped whenever the importer writes different files for the same STEP
 #: input: it is part of the cache key of converted files.
-IMPORTER_VERSION = "1"
+IMPORTER_VERSION = "2"
 
 #: The part file's format version (its first line).
 FORMAT_VERSION = 1
@@ -45,10 +45,6 @@ FORMAT_VERSION = 1
 #: How far the trim polygons may stray from the true boundary, in space, as a
 #: fraction of the part's bounding-box diagonal.
 FLATTENING = 1e-7
-
-#: Samples on each segment of a trim polygon at which its distance to the
-#: pcurve is measured (fractions of the segment).
-_PROBES = (0.25, 0.5, 0.75)
 
 STEP_SUFFIXES = (".step", ".stp")
 
@@ -688,55 +684,194 @@ def _unwrapped_surface(face):
 #  Trim loops
 # ---------------------------------------------------------------------------
 
-def _flatten_edge(c2d, surface, t0: float, t1: float, eps: float, exact: bool):
-    """Points of a pcurve from t0 to t1 (the last one left out) such that the
-    polygon, mapped through the surface, stays within eps of the mapped pcurve
-    at every probe; and the largest error measured."""
-    def uv(t):
-        p = c2d.Value(t)
-        return p.X(), p.Y()
-
-    def space(u, v):
-        p = surface.Value(u, v)
-        return np.array((p.X(), p.Y(), p.Z()))
-
-    if exact:  # a line in (u, v): the polygon of its ends is the pcurve itself
-        return [uv(t0)], 0.0
-    n0 = 8
-    ts = [t0 + (t1 - t0) * k / n0 for k in range(n0 + 1)]
-    pts = [uv(t) for t in ts]
-    out, worst = [], 0.0
-    stack = [(ts[k], ts[k + 1], pts[k], pts[k + 1], 0) for k in range(n0 - 1, -1, -1)]
-    while stack:
-        ta, tb, pa, pb, depth = stack.pop()
-        err = 0.0
-        for f in _PROBES:
-            q = uv(ta + f * (tb - ta))
-            chord = space(pa[0] + f * (pb[0] - pa[0]), pa[1] + f * (pb[1] - pa[1]))
-            err = max(err, float(np.linalg.norm(space(*q) - chord)))
-        if err > eps and depth < 40:
-            tm = 0.5 * (ta + tb)
-            pm = uv(tm)
-            stack.append((tm, tb, pm, pb, depth + 1))
-            stack.append((ta, tm, pa, pm, depth + 1))
-        else:
-            out.append(pa)
-            worst = max(worst, err)
-    return out, worst
+def _bezier_speed(p: np.ndarray, w: np.ndarray, axis: int) -> float:
+    """A bound of |dF/ds| over a rational Bezier curve or patch (control points
+    p, weights w > 0) along `axis` of its net, s in [0, 1]. The curves along
+    that axis have their control points in the net's hull and their weights in
+    [w_min, w_max], so by the quotient rule (N' - F W' = m sum B (w_i+1 (P_i+1 -
+    F) - w_i (P_i - F))) |F_s| <= 2 m (w_max / w_min) D, D the net's diameter;
+    m max |dP| when the weights are equal."""
+    m = p.shape[axis] - 1
+    if m == 0:
+        return 0.0
+    if np.ptp(w) <= 1e-12 * w.max():
+        return m * float(np.max(np.linalg.norm(np.diff(p, axis=axis), axis=-1)))
+    flat = p.reshape(-1, 3)
+    diameter = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
+    return 2 * m * float(w.max() / w.min()) * diameter
 
 
-def _trim_loops(face, eps: float, index: int, source: str):
+def _curve_bound(curve, lo: float, hi: float, centre: np.ndarray) -> tuple[float, float]:
+    """For a basis curve (GeomAdaptor_Curve) over [lo, hi] of its parameter:
+    bounds of |C - centre| and of |C'| (for splines over the whole curve, all
+    its Bezier arcs: a superset)."""
+    from OCP.GeomAbs import GeomAbs_BezierCurve, GeomAbs_BSplineCurve, GeomAbs_Circle, \
+        GeomAbs_Ellipse, GeomAbs_Line
+    from OCP.GeomConvert import GeomConvert_BSplineCurveToBezierCurve
+    from OCP.collections import Array1_double as TColStd_Array1OfReal
+
+    kind = curve.GetType()
+    if kind == GeomAbs_Line:  # unit speed; |C - centre| is convex: largest at an end
+        return max(float(np.linalg.norm(_vec(curve.Value(t)) - centre)) for t in (lo, hi)), 1.0
+    if kind in (GeomAbs_Circle, GeomAbs_Ellipse):
+        c = curve.Circle() if kind == GeomAbs_Circle else curve.Ellipse()
+        r = c.Radius() if kind == GeomAbs_Circle else c.MajorRadius()
+        return float(np.linalg.norm(_vec(c.Location()) - centre)) + r, r
+    if kind not in (GeomAbs_BSplineCurve, GeomAbs_BezierCurve):
+        return math.inf, math.inf  # the importer refuses these faces itself
+    bs, _ = _non_periodic_curve(curve)
+    conv = GeomConvert_BSplineCurveToBezierCurve(bs)
+    knots = TColStd_Array1OfReal(1, conv.NbArcs() + 1)
+    conv.Knots(knots)
+    reach = speed = 0.0
+    for i in range(1, conv.NbArcs() + 1):
+        arc = conv.Arc(i)
+        pts = np.array([_vec(arc.Pole(k)) for k in range(1, arc.NbPoles() + 1)])
+        w = np.array([arc.Weight(k) for k in range(1, arc.NbPoles() + 1)])
+        if not np.all(w > 0):
+            return math.inf, math.inf
+        reach = max(reach, float(np.max(np.linalg.norm(pts - centre, axis=1))))
+        speed = max(speed, _bezier_speed(pts, w, 0) / (knots.Value(i + 1) - knots.Value(i)))
+    return reach, speed
+
+
+def _speed_bound(kind: str, s, box) -> float:
+    """A bound of |DF| (the operator norm of (F_u F_v)) over the (u, v) box of
+    the face's surface (the adaptor s): how far the surface moves in space per
+    unit of its parameters. Elementary surfaces and revolutions have F_u and F_v
+    orthogonal (the larger length bounds it): plane 1, cylinder max(r, 1), cone
+    max(|R + v sin a|, 1), sphere R, torus R + r, revolution max(|C - A|, |C'|)
+    (A on the axis). Extrusions: sqrt(|C'|^2 + 1). Spline faces: their rational
+    Bezier patches, F_u = F_s / (u1 - u0)."""
+    u0, u1, v0, v1 = box
+    if kind == "plane":
+        return 1.0
+    if kind == "cylinder":
+        return max(s.Cylinder().Radius(), 1.0)
+    if kind == "cone":
+        c = s.Cone()
+        return max(abs(c.RefRadius() + v * math.sin(c.SemiAngle())) for v in (v0, v1, 1.0))
+    if kind == "sphere":
+        return s.Sphere().Radius()
+    if kind == "torus":
+        t = s.Torus()
+        return abs(t.MajorRadius()) + abs(t.MinorRadius())
+    if kind == "revolution":
+        reach, speed = _curve_bound(s.BasisCurve(), v0, v1, _vec(s.AxeOfRevolution().Location()))
+        return max(reach, speed)
+    if kind == "extrusion":
+        _, speed = _curve_bound(s.BasisCurve(), u0, u1, np.zeros(3))
+        return math.hypot(speed, 1.0)
+    out = 0.0
+    for rect, pts in _bezier_patches(s, (s.FirstUParameter(), s.LastUParameter(),
+                                         s.FirstVParameter(), s.LastVParameter())):
+        w = pts[..., 3]
+        if not np.all(w > 0):
+            return math.inf
+        fu = _bezier_speed(pts[..., :3], w, 1) / (rect[1] - rect[0])
+        fv = _bezier_speed(pts[..., :3], w, 0) / (rect[3] - rect[2])
+        out = max(out, math.hypot(fu, fv))
+    return out
+
+
+def _pcurve_arcs(c2d, t0: float, t1: float) -> np.ndarray:
+    """The pcurve from t0 < t1 as rational Bezier arcs, (N, k + 1, 3) homogeneous
+    control points (w u, w v, w), in order along the curve (Open CASCADE's exact
+    conversion of lines, conics and splines)."""
+    from OCP.Geom2d import Geom2d_TrimmedCurve
+    from OCP.Geom2dConvert import Geom2dConvert, Geom2dConvert_BSplineCurveToBezierCurve
+
+    bs = Geom2dConvert.CurveToBSplineCurve_s(Geom2d_TrimmedCurve(c2d.Curve(), t0, t1))
+    conv = Geom2dConvert_BSplineCurveToBezierCurve(bs)
+    arcs = []
+    for i in range(1, conv.NbArcs() + 1):
+        arc = conv.Arc(i)
+        k = arc.NbPoles()
+        h = np.empty((k, 3))
+        for j in range(1, k + 1):
+            w = arc.Weight(j)
+            h[j - 1] = (w * arc.Pole(j).X(), w * arc.Pole(j).Y(), w)
+        arcs.append(h)
+    degree = max(len(h) for h in arcs)
+    return np.stack([_elevated(h, degree) for h in arcs])
+
+
+def _elevated(h: np.ndarray, count: int) -> np.ndarray:
+    """A Bezier arc's homogeneous control points raised to `count` points."""
+    while len(h) < count:
+        k = len(h)
+        a = np.arange(1, k)[:, None] / k
+        h = np.concatenate([h[:1], a * h[:-1] + (1 - a) * h[1:], h[-1:]])
+    return h
+
+
+def _chord_errors(h: np.ndarray) -> np.ndarray:
+    """For arcs (N, k + 1, 3): the largest distance in (u, v) from a control point
+    to the chord between the arc's ends. The arc lies in the hull of its control
+    points (positive weights) and the distance to a segment is convex, so no point
+    of the arc is farther from the chord; and each point of the chord has a point
+    of the arc over it (the arc runs from end to end), no farther than that."""
+    p = h[..., :2] / h[..., 2:]
+    a, e = p[:, :1], p[:, -1:] - p[:, :1]
+    ee = np.maximum(np.sum(e * e, axis=2), 1e-300)
+    s = np.clip(np.sum((p - a) * e, axis=2) / ee, 0.0, 1.0)
+    return np.sqrt(np.max(np.sum((p - a - s[..., None] * e) ** 2, axis=2), axis=1))
+
+
+def _halves(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """De Casteljau at the middle, in homogeneous coordinates."""
+    left, right, q = [h[:, 0]], [h[:, -1]], h
+    for _ in range(h.shape[1] - 1):
+        q = 0.5 * (q[:, :-1] + q[:, 1:])
+        left.append(q[:, 0])
+        right.append(q[:, -1])
+    return np.stack(left, axis=1), np.stack(right[::-1], axis=1)
+
+
+def _flatten_arcs(h: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
+    """Arcs (in order) cut in halves until each is within delta of its chord in
+    (u, v): the polygon's points (the last end left out) and the largest distance."""
+    done_key, done_pts, worst = [], [], 0.0
+    key = np.arange(len(h), dtype=np.float64)  # the arc's place along the curve
+    width = 1.0
+    for _ in range(60):
+        err = _chord_errors(h)
+        ok = err <= delta
+        done_key.append(key[ok])
+        done_pts.append(h[ok, 0, :2] / h[ok, 0, 2:])
+        worst = max(worst, float(err[ok].max(initial=0.0)))
+        if ok.all():
+            break
+        h, key, width = h[~ok], key[~ok], 0.5 * width
+        left, right = _halves(h)
+        h = np.concatenate([left, right])
+        key = np.concatenate([key, key + width])
+    else:
+        raise ValueError("a pcurve that does not flatten")
+    order = np.argsort(np.concatenate(done_key), kind="stable")
+    return np.concatenate(done_pts)[order], worst
+
+
+def _trim_loops(face, kind: str, s, eps: float, index: int, source: str):
     """The face's wires as closed polygons in (u, v), in Open CASCADE's
-    parameters; the largest flattening error; the largest edge tolerance."""
+    parameters; the bound of their flattening error in space; the largest edge
+    tolerance. Every pcurve's polygon is within eps / L of it in (u, v), L a bound
+    of |DF| over the face's bounds (grown by 1%), so within eps of it in space."""
     from OCP.BRep import BRep_Tool
-    from OCP.BRepAdaptor import BRepAdaptor_Curve2d, BRepAdaptor_Surface
-    from OCP.BRepTools import BRepTools_WireExplorer
+    from OCP.BRepAdaptor import BRepAdaptor_Curve2d
+    from OCP.BRepTools import BRepTools, BRepTools_WireExplorer
     from OCP.GeomAbs import GeomAbs_Line
     from OCP.TopAbs import TopAbs_REVERSED, TopAbs_WIRE
     from OCP.TopExp import TopExp_Explorer
     from OCP.TopoDS import TopoDS
 
-    surface = BRepAdaptor_Surface(face)
+    umin, umax, vmin, vmax = BRepTools.UVBounds_s(face)
+    du, dv = 0.01 * (umax - umin) + 1e-9, 0.01 * (vmax - vmin) + 1e-9
+    speed = _speed_bound(kind, s, (umin - du, umax + du, vmin - dv, vmax + dv))
+    if not (math.isfinite(speed) and speed > 0):
+        raise CadError(f"vecsurf: {source}: face {index} ({kind}) has a surface whose "
+                       "weights are not positive; repair the part in the CAD tool")
+    delta = eps / speed
     loops, worst, edge_tol = [], 0.0, 0.0
     wires = TopExp_Explorer(face, TopAbs_WIRE)
     while wires.More():
@@ -748,17 +883,19 @@ def _trim_loops(face, eps: float, index: int, source: str):
             edge_tol = max(edge_tol, BRep_Tool.Tolerance_s(edge))
             c2d = BRepAdaptor_Curve2d(edge, face)
             t0, t1 = c2d.FirstParameter(), c2d.LastParameter()
-            if edge.Orientation() == TopAbs_REVERSED:
-                t0, t1 = t1, t0
-            exact = c2d.GetType() == GeomAbs_Line
-            if BRep_Tool.Degenerated_s(edge) and not exact:
+            if c2d.GetType() == GeomAbs_Line:
+                # a line in (u, v): the polygon of its ends is the pcurve itself
+                seg = np.array([c2d.Value(t).Coord() for t in (t0, t1)])
+            elif BRep_Tool.Degenerated_s(edge):
                 # a pole: one point in space, so only its (u, v) shape matters
-                seg = [c2d.Value(t0 + (t1 - t0) * k / 32).Coord() for k in range(32)]
-                err = 0.0
+                seg = np.array([c2d.Value(t0 + (t1 - t0) * k / 32).Coord() for k in range(33)])
             else:
-                seg, err = _flatten_edge(c2d, surface, t0, t1, eps, exact)
-            pts.extend(seg)
-            worst = max(worst, err)
+                seg, err = _flatten_arcs(_pcurve_arcs(c2d, t0, t1), delta)
+                seg = np.concatenate([seg, [c2d.Value(t1).Coord()]])
+                worst = max(worst, speed * err)
+            if edge.Orientation() == TopAbs_REVERSED:
+                seg = seg[::-1]
+            pts.extend(seg[:-1])
             edges.Next()
         wires.Next()
         poly = _dedupe(np.array(pts, dtype=np.float64))
@@ -848,7 +985,7 @@ def convert_face(source_face: SourceFace, index: int, color: int, diagonal: floa
     s = _unwrapped_surface(face)
     kind = _surface_kind(s, index, source)
     eps = FLATTENING * diagonal
-    loops, worst, edge_tol = _trim_loops(face, eps, index, source)
+    loops, worst, edge_tol = _trim_loops(face, kind, s, eps, index, source)
     tolerance = edge_tol + max(eps, worst)
     bounds = tuple(BRepTools.UVBounds_s(face))
     rng = _grown_range(face, loops, bounds, tolerance)
