@@ -27,6 +27,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <limits>
 #include <cstdio>
 #include <random>
 #include <string>
@@ -153,6 +154,63 @@ __attribute__((noinline)) size_t walk_alone(const TreeTraversal &tr, const std::
     return hits;
 }
 
+/// The closed forms of the torus and the sphere: F, F_u, F_v, written out.
+struct ClosedForm {
+    bool torus;
+    VECSURF_INLINE void eval(double u, double v, Vec3 &p, Vec3 &fu, Vec3 &fv) const {
+        double su = std::sin(u), cu = std::cos(u), sv = std::sin(v), cv = std::cos(v);
+        if (torus) {
+            double rho = 1 + 0.35 * cv;
+            p = Vec3(rho * cu, rho * su, 0.35 * sv);
+            fu = Vec3(-rho * su, rho * cu, 0);
+            fv = Vec3(-0.35 * sv * cu, -0.35 * sv * su, 0.35 * cv);
+        } else {
+            p = Vec3(su * cv, su * sv, cu);
+            fu = Vec3(cu * cv, cu * sv, -su);
+            fv = Vec3(-su * sv, su * cv, 0);
+        }
+    }
+};
+
+/// The iteration's floor: from every seed the iteration started Newton from,
+/// one hand-written Newton on the closed form (the same residual e1, e2 . (F -
+/// o), the same quadratic exit and stall rule, no certificate, no chart, no
+/// interpreter). Returns the hits in range, to keep the work.
+__attribute__((noinline)) size_t newton_floor(const ClosedForm &F, const std::vector<NewtonSeed> &seeds,
+                                              double scale) {
+    size_t hits = 0;
+    const double quadratic = 1e-5 * scale;
+    for (const NewtonSeed &s : seeds) {
+        double u = s.u, v = s.v, g_best = std::numeric_limits<double>::infinity();
+        int worse = 0;
+        bool converged = false;
+        Vec3 p, fu, fv;
+        for (int it = 0; it < DomainIteration::MaxNewtonSteps; ++it) {
+            F.eval(u, v, p, fu, fv);
+            Vec3 w = p - s.o;
+            double g1 = dot(s.e1, w), g2 = dot(s.e2, w), g = std::sqrt(g1 * g1 + g2 * g2);
+            if (g < 0.9 * g_best) {
+                g_best = g;
+                worse = 0;
+            } else if (++worse >= 2)
+                break;
+            double j11 = dot(s.e1, fu), j12 = dot(s.e1, fv), j21 = dot(s.e2, fu), j22 = dot(s.e2, fv);
+            double det = j11 * j22 - j12 * j21;
+            if (!(std::abs(det) > 0.0)) break;
+            double du = (j12 * g2 - j22 * g1) / det, dv = (j21 * g1 - j11 * g2) / det;
+            u += du;
+            v += dv;
+            if (std::abs(du) * norm(fu) + std::abs(dv) * norm(fv) <= quadratic) {
+                converged = true;
+                break;
+            }
+        }
+        double t = dot(p - s.o, s.d) / dot(s.d, s.d);
+        hits += converged && t >= 0 && t <= s.maxt;
+    }
+    return hits;
+}
+
 } // namespace
 
 int main(int argc, char **argv) {
@@ -224,4 +282,24 @@ int main(int argc, char **argv) {
     }
     std::sort(walk.begin(), walk.end());
     printf("the walk alone (every leaf entered, no piece tried) %.1f ms\n", walk[walk.size() / 2] * 1e3);
+    if (which == "teapot") return 0;
+    // The seeds of one replay of every kind, then the closed-form Newton from them
+    std::vector<NewtonSeed> seeds;
+    newton_seeds = &seeds;
+    for (int k = 0; k < Kinds; ++k) replay_kind(tr, rays, k);
+    newton_seeds = nullptr;
+    ClosedForm F{ which == "torus" };
+    std::vector<double> floor;
+    size_t floor_hits = 0;
+    for (int r = 0; r < repeats; ++r) {
+        auto t0 = std::chrono::steady_clock::now();
+        floor_hits = newton_floor(F, seeds, T.scale);
+        floor.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    }
+    std::sort(floor.begin(), floor.end());
+    double walk_ms = walk[walk.size() / 2] * 1e3, newton_ms = floor[floor.size() / 2] * 1e3;
+    printf("closed-form Newton from the iteration's %zu seeds (%.3f per ray, %zu roots in range) %.1f ms\n",
+           seeds.size(), double(seeds.size()) / rays.size(), floor_hits, newton_ms);
+    printf("floor of the method (walk alone + closed-form Newton) %.1f ms; all rays / floor %.2f\n",
+           walk_ms + newton_ms, total * 1e3 / (walk_ms + newton_ms));
 }

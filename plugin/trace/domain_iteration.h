@@ -45,6 +45,16 @@ inline Counters counters;
 #define VECSURF_COUNT(x) ((void) 0)
 #endif
 
+// Built into tools/replay.cpp only: where every Newton run starts, so that the
+// harness can run the method's floor (a closed-form Newton) from the same seeds.
+#if defined(VECSURF_SEED_LOG)
+struct NewtonSeed {
+    Vec3 o, d, e1, e2;
+    double maxt, u, v;
+};
+inline std::vector<NewtonSeed> *newton_seeds = nullptr;
+#endif
+
 /// A ray (T = double; the walk's boxes see it as floats).
 template <typename T> struct RayT {
     Vec3T<T> o, d;
@@ -868,6 +878,9 @@ private:
                 std::pair<double, double> uv0, const Box &box, Hit &out, double patience) const {
         const RayD &r = pr.ray;
         VECSURF_COUNT(newton);
+#if defined(VECSURF_SEED_LOG)
+        if (newton_seeds) newton_seeds->push_back({ r.o, r.d, pr.e1, pr.e2, r.maxt, uv0.first, uv0.second });
+#endif
         const Surface &S = m_s[pc.surface];
         double u = uv0.first, v = uv0.second, x, y;
         chart.from_param(u, v, x, y);

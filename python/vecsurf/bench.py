@@ -10,6 +10,11 @@ alternatives a user would pick, as ratios measured side by side in one run.
   tori share one tree);
 - `traversal_only` rows: the walk of the tree alone, every domain reporting
   no hit (the floor of the walk);
+- "floor of the method" rows (from a checkout, `--floor` alone): the shape's
+  callback on the rays of the bench's scene (`tools/replay.cpp`, built here)
+  against the method's floor on the same rays: the walk alone plus one
+  hand-written Newton on the closed-form torus (sphere) from the seeds the
+  iteration started Newton from;
 - the trees' build time and memory against the memory of the meshes
   (positions and indices, and all Mitsuba keeps of a mesh), the load of the
   16 tori and of an exponential shell;
@@ -464,6 +469,85 @@ def run_cad(args) -> int:
     return 0
 
 
+FLOOR_SKIP = ("floor of the method: skipped (it builds tools/replay.cpp: run the bench from "
+              "a checkout of vecsurf, with cmake and ninja installed)")
+
+
+def replay_binary() -> Path | None:
+    """tools/replay.cpp built in the checkout's build-replay/ (configured and
+    built here when missing or older than the plugin's sources), or None
+    outside a checkout."""
+    import shutil
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    source = root / "tools" / "replay.cpp"
+    if not source.is_file() or not shutil.which("cmake") or not shutil.which("ninja"):
+        return None
+    build = root / "build-replay"
+    binary = build / "vecsurf_replay"
+    if not (build / "build.ninja").is_file():
+        subprocess.run(["cmake", "-S", str(root), "-B", str(build), "-G", "Ninja",
+                        "-DCMAKE_BUILD_TYPE=Release", "-DVECSURF_REPLAY=ON",
+                        f"-DPython_EXECUTABLE={sys.executable}"],
+                       check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(["ninja", "-C", str(build), "vecsurf_replay"], check=True,
+                   stdout=subprocess.DEVNULL)
+    return binary
+
+
+def parse_replay(text: str) -> dict:
+    """The figures of one `vecsurf_replay` run (ms over all its rays)."""
+    def number(pattern):
+        m = re.search(pattern, text)
+        if m is None:
+            raise RuntimeError(f"vecsurf bench: vecsurf_replay printed no {pattern!r}:\n{text}")
+        return float(m.group(1))
+    return {"rays": number(r": (\d+) rays, tree"), "callback": number(r"all rays ([\d.]+) ms"),
+            "walk": number(r"the walk alone .* ([\d.]+) ms"),
+            "newton": number(r"closed-form Newton .* ([\d.]+) ms"),
+            "seeds": number(r"from the iteration's (\d+) seeds")}
+
+
+def floor_section(repeats: int) -> tuple[list, list]:
+    """The vector torus's and sphere's callback against the floor of the method,
+    measured by vecsurf_replay on the bench's rays (one thread)."""
+    import subprocess
+
+    binary = replay_binary()
+    if binary is None:
+        print(FLOOR_SKIP)
+        return [], [FLOOR_SKIP]
+    rows, lines = [], []
+    for name in ("torus", "sphere"):
+        out = subprocess.run([str(binary), name, str(max(3, repeats))], check=True,
+                             capture_output=True, text=True).stdout
+        f = parse_replay(out)
+        floor = f["walk"] + f["newton"]
+        rows.append((f"vector {name} callback / floor of the method (one replay of the "
+                     f"bench's rays)", f["callback"] * 1e-3, floor * 1e-3, f["callback"] / floor))
+        line = (f"vector {name}: callback {f['callback']:.1f} ms on {f['rays']:.0f} rays; "
+                f"floor {floor:.1f} ms = walk alone {f['walk']:.1f} + closed-form Newton "
+                f"{f['newton']:.1f} from {f['seeds']:.0f} seeds; ratio {f['callback'] / floor:.2f}, "
+                f"iteration (callback - walk) / Newton floor "
+                f"{(f['callback'] - f['walk']) / f['newton']:.2f}")
+        lines.append(line)
+        print(line, flush=True)
+    return rows, lines
+
+
+def run_floor(args) -> int:
+    """`bench --floor`: the floor rows alone."""
+    rows, lines = floor_section(args.repeats)
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write(f"Measured by `python -m vecsurf bench --floor` ({machine()}).\n\n")
+            _write_table(f, rows)
+            f.write("\n" + _bullets(lines))
+    return 0
+
+
 def _write_table(f, rows) -> None:
     f.write("| comparison | vectorsurface (s) | alternative (s) | ratio |\n|---|---|---|---|\n")
     for name, ta, tb, r in rows:
@@ -484,6 +568,8 @@ def run(args) -> int:
         return stages.run(args)
     if getattr(args, "cad", False):
         return run_cad(args)
+    if getattr(args, "floor", False):
+        return run_floor(args)
     res, spp, rep = args.res, args.spp, args.repeats
     rows, floors = [], []
 
@@ -557,6 +643,10 @@ def run(args) -> int:
                  f"{tree_stats(scene16.shapes()[0])['tree_shared_by']:.0f} shapes); "
                  f"exponential shell: load {t_shell:.2f} s")
     print(lines[-1])
+    print()
+    floor_table, floor_lines = floor_section(rep)
+    rows += floor_table
+    lines += floor_lines
     print()
     cad_table, cad_lines = cad_section(res, spp, rep)
     rows += cad_table

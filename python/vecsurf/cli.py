@@ -305,6 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: only the CAD row (the last of the full bench): a 55-face part "
                    "with B-spline faces against Open CASCADE's meshes at chord errors 1e-3 and "
                    "1e-4 of its diagonal; render time, memory, import and load; needs the cad extra")
+    s.add_argument("--floor", action="store_true",
+                   help="instead: only the floor rows: the shape's callback on the bench's rays "
+                   "against the walk alone plus a closed-form Newton from the same seeds "
+                   "(builds tools/replay.cpp; needs a checkout, cmake and ninja)")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser(
