@@ -42,7 +42,8 @@ enum class Op : uint8_t {
     Const, U, V, Param,
     Add, Sub, Mul, Div, Neg, PowInt, Pow,
     Sin, Cos, Tan, Asin, Acos, Atan, Atan2,
-    Sinh, Cosh, Tanh, Exp, Log, Sqrt, Abs, Min, Max
+    Sinh, Cosh, Tanh, Exp, Log, Sqrt, Abs, Min, Max,
+    MulC, AddC  ///< a * c, a + c: a product or sum with a number, fused (Program::schedule)
 };
 
 struct Instr {
@@ -55,6 +56,9 @@ struct Instr {
     int32_t partner = -1;
     bool by_partner = false;
 };
+
+/// Which instructions evaluate() runs.
+enum class Pass { All, WithoutV, WithV };
 
 /// The maximum number of distinct nodes a surface may have (keeps the
 /// evaluator's registers on the stack: no allocation in the inner loop).
@@ -69,6 +73,10 @@ struct Program {
     /// Per instruction: does it depend on v? (The sampling evaluates the rest
     /// once per row of constant u.)
     std::vector<uint8_t> uses_v;
+    /// The instructions each Pass runs, in order: without the numbers that only
+    /// fused products and sums read, and without the second of each sin/cos
+    /// pair (its partner writes it). Empty: every instruction runs.
+    std::array<std::vector<uint32_t>, 3> schedule;
     size_t size() const { return code.size(); }
     /// Twice differentiable wherever it is defined: no abs, min, max.
     bool smooth() const {
@@ -89,11 +97,44 @@ struct Program {
             uses_v[i] = in.op == Op::V ||
                         (!leaf && (uses_v[in.a] || (binary && uses_v[in.b])));
         }
+        make_schedule();
+    }
+
+private:
+    /// Fuse each product or sum with a number into MulC / AddC (three
+    /// multiplications of a jet for the five of a product with a constant jet,
+    /// and one dispatch fewer when the number has no other reader), then list
+    /// the instructions each pass runs.
+    void make_schedule() {
+        const size_t n = code.size();
+        for (Instr &in : code) {
+            if (in.op != Op::Mul && in.op != Op::Add) continue;
+            bool a_num = code[in.a].op == Op::Const, b_num = code[in.b].op == Op::Const;
+            if (a_num == b_num) continue;
+            in.c = a_num ? code[in.a].c : code[in.b].c;
+            in.a = a_num ? in.b : in.a;
+            in.b = 0;
+            in.op = in.op == Op::Mul ? Op::MulC : Op::AddC;
+        }
+        std::vector<uint8_t> read(n, 0);
+        for (uint32_t o : out) read[o] = 1;
+        for (const Instr &in : code) {
+            bool leaf = in.op == Op::Const || in.op == Op::U || in.op == Op::V || in.op == Op::Param;
+            bool binary = in.op == Op::Add || in.op == Op::Sub || in.op == Op::Mul || in.op == Op::Div ||
+                          in.op == Op::Pow || in.op == Op::Atan2 || in.op == Op::Min || in.op == Op::Max;
+            if (!leaf) read[in.a] = 1;
+            if (binary) read[in.b] = 1;
+        }
+        for (auto &s : schedule) s.clear();
+        for (uint32_t i = 0; i < n; ++i) {
+            const Instr &in = code[i];
+            if (in.by_partner || (in.op == Op::Const && !read[i])) continue;
+            schedule[(size_t) Pass::All].push_back(i);
+            schedule[uses_v[i] ? (size_t) Pass::WithV : (size_t) Pass::WithoutV].push_back(i);
+        }
     }
 };
 
-/// Which instructions evaluate() runs.
-enum class Pass { All, WithoutV, WithV };
 
 // -----------------------------------------------------------------------
 //  Parser: recursive descent, building hash-consed, constant-folded nodes
@@ -521,20 +562,23 @@ void evaluate(const Program &program, const T &u, const T &v,
         &&op_Const, &&op_U, &&op_V, &&op_Param, &&op_Add, &&op_Sub, &&op_Mul, &&op_Div,
         &&op_Neg, &&op_PowInt, &&op_Pow, &&op_Sin, &&op_Cos, &&op_Tan, &&op_Asin, &&op_Acos,
         &&op_Atan, &&op_Atan2, &&op_Sinh, &&op_Cosh, &&op_Tanh, &&op_Exp, &&op_Log, &&op_Sqrt,
-        &&op_Abs, &&op_Min, &&op_Max
+        &&op_Abs, &&op_Min, &&op_Max, &&op_MulC, &&op_AddC
     };
-    static_assert(sizeof(handler) / sizeof(handler[0]) == (size_t) Op::Max + 1);
-    const size_t n = program.code.size();
+    static_assert(sizeof(handler) / sizeof(handler[0]) == (size_t) Op::AddC + 1);
     const Instr *code = program.code.data();
-    size_t i = (size_t) -1;
+    // A scheduled program runs its pass's list; otherwise every instruction
+    const std::vector<uint32_t> &sched = program.schedule[(size_t) pass];
+    const bool all = program.schedule[0].empty();
+    const uint32_t *order = sched.data();
+    const size_t n = all ? program.code.size() : sched.size();
+    size_t i = 0, j = (size_t) -1;
     const Instr *in_ptr = nullptr;
     J *rp = nullptr;
     const J *ap = nullptr, *bp = nullptr;
 #define VECSURF_NEXT                                                                  \
     do {                                                                              \
-        do {                                                                          \
-            if (++i == n) goto done;                                                  \
-        } while (pass != Pass::All && (program.uses_v[i] != 0) != (pass == Pass::WithV)); \
+        if (++j == n) goto done;                                                      \
+        i = all ? j : order[j];                                                       \
         in_ptr = code + i;                                                            \
         ap = regs + in_ptr->a;                                                        \
         bp = regs + in_ptr->b;                                                        \
@@ -567,6 +611,17 @@ void evaluate(const Program &program, const T &u, const T &v,
                 R.v = A.v - B.v; R.du = A.du - B.du; R.dv = A.dv - B.dv;
                 if constexpr (Order == 2) { R.uu = A.uu - B.uu; R.uv = A.uv - B.uv; R.vv = A.vv - B.vv; }
                 VECSURF_NEXT;
+            op_MulC: [&] {
+                const T c(IN.c);
+                R.v = A.v * c; R.du = A.du * c; R.dv = A.dv * c;
+                if constexpr (Order == 2) { R.uu = A.uu * c; R.uv = A.uv * c; R.vv = A.vv * c; }
+            }();
+            VECSURF_NEXT;
+            op_AddC: [&] {
+                R.v = A.v + T(IN.c); R.du = A.du; R.dv = A.dv;
+                if constexpr (Order == 2) { R.uu = A.uu; R.uv = A.uv; R.vv = A.vv; }
+            }();
+            VECSURF_NEXT;
             op_Neg:
                 R.v = -A.v; R.du = -A.du; R.dv = -A.dv;
                 if constexpr (Order == 2) { R.uu = -A.uu; R.uv = -A.uv; R.vv = -A.vv; }
