@@ -9,6 +9,15 @@
     and (u, v) is uniform inside it. The density by area at F(u, v) in cell
     (i, j) is then
         p = (A_ij / A) / (du dv |F_u x F_v|(u, v)).
+    The cell is picked in two steps, its row i (a surface's cells along v
+    at one u) by the first sample and its column j within the row by the
+    second, so that the map from [0, 1]^2 is continuous along each row and
+    a cell is a rectangle of the square, as warp::square_to_uniform_sphere
+    is on Mitsuba's sphere. One pick along all cells in a row cut the
+    square into slivers 1/(C^2) wide: the octree guiding of the projective
+    integrators, which estimates each leaf's mass from uniform samples and
+    drops a leaf that saw none, lost most of a small light's shadow there
+    (docs/differentiable.md).
 
     On a trimmed face (a CAD part) a cell counts only its part inside the
     trim. A cell the trim's edges cross is cut, exactly, into convex pieces
@@ -313,6 +322,21 @@ public:
         if (!m_trimmed) {
             std::vector<ScalarFloat> pmf(cells.area.begin(), cells.area.end());
             m_distr = DiscreteDistribution<Float>(pmf.data(), pmf.size());
+            // The rows' masses and, per row, the cumulative share of its cells
+            // (uniform in a row without area: it is never picked)
+            const size_t C = (size_t) m_per_side, rows = cells.area.size() / C;
+            std::vector<ScalarFloat> row_mass(rows), cdf(rows * C);
+            for (size_t r = 0; r < rows; ++r) {
+                double sum = 0, acc = 0;
+                for (size_t j = 0; j < C; ++j) sum += cells.area[r * C + j];
+                for (size_t j = 0; j < C; ++j) {
+                    acc += sum > 0 ? cells.area[r * C + j] : 1.0;
+                    cdf[r * C + j] = (ScalarFloat) (j + 1 == C ? 1.0 : acc / (sum > 0 ? sum : C));
+                }
+                row_mass[r] = (ScalarFloat) sum;
+            }
+            m_rows = DiscreteDistribution<Float>(row_mass.data(), rows);
+            m_row_cdf = dr::load<FloatStorage>(cdf.data(), cdf.size());
             return;
         }
         // Entries in proportion to their (u, v) area within their cell: the
@@ -352,24 +376,34 @@ public:
                                             Mask active) const {
         if (m_trimmed) return sample_entry(I, sample, active);
         const uint32_t C = (uint32_t) m_per_side;
-        auto [cell, sx, cell_pmf] = m_distr.sample_reuse_pmf(sample.x(), active);
-        UInt32 surface = cell / (C * C), rest = cell - surface * (C * C);
-        UInt32 i = rest / C, j = rest - i * C;
+        auto [row, sx, row_pmf] = m_rows.sample_reuse_pmf(sample.x(), active);
+        auto [j, sy] = in_row(row, sample.y(), active);
+        UInt32 surface = row / C, i = row - surface * C, cell = row * C + j;
         ScalarFloat inv_c = 1.f / (ScalarFloat) C;
         ParameterPoint q;
         q.surface = surface;
         q.R = I.ranges_of(surface, active);
         q.u = dr::clip(q.R.u_min + (Float(i) + dr::clip(sx, 0.f, 1.f)) * inv_c * q.R.su,
                        q.R.u_lo, q.R.u_hi);
-        q.v = dr::clip(q.R.v_min + (Float(j) + sample.y()) * inv_c * q.R.sv, q.R.v_lo, q.R.v_hi);
-        return { q, cell_pmf };
+        q.v = dr::clip(q.R.v_min + (Float(j) + dr::clip(sy, 0.f, 1.f)) * inv_c * q.R.sv,
+                       q.R.v_lo, q.R.v_hi);
+        // The cell's probability as pdf_position reads it (the product of
+        // the two picks' up to rounding)
+        return { q, m_distr.eval_pmf_normalized(cell, active) };
     }
 
     /// The sample that gives q (the inverse of sample()).
+    /// Untrimmed figures only (a trimmed one hands out no silhouettes).
     Point2f invert(const ParameterPoint &q, Mask active) const {
+        if (m_trimmed) return dr::zeros<Point2f>(dr::width(q.u));
+        const uint32_t C = (uint32_t) m_per_side;
         auto [cell, fu, fv] = cell_of(q);
-        Float pmf = m_distr.eval_pmf_normalized(cell, active);
-        return { m_distr.eval_cdf_normalized(cell, active) - pmf + fu * pmf, fv };
+        UInt32 row = cell / C, j = cell - row * C;
+        Float pmf = m_rows.eval_pmf_normalized(row, active);
+        Float x = m_rows.eval_cdf_normalized(row, active) - pmf + fu * pmf;
+        Float hi = dr::gather<Float>(m_row_cdf, cell, active),
+              lo = dr::gather<Float>(m_row_cdf, cell - 1, active && j > 0u);
+        return { x, dr::fmadd(hi - lo, fv, lo) };
     }
 
     /// The probability of q's cell (with trims: spread over its region's
@@ -386,6 +420,18 @@ public:
     }
 
 private:
+    /// The column of row `row` for the sample y, and y's place inside it.
+    std::pair<UInt32, Float> in_row(const UInt32 &row, const Float &y, Mask active) const {
+        const uint32_t C = (uint32_t) m_per_side;
+        UInt32 first = row * C;
+        UInt32 j = dr::binary_search<UInt32>(0, C - 1, [&](const UInt32 &k) {
+            return dr::gather<Float>(m_row_cdf, first + k, active) < y;
+        });
+        Float hi = dr::gather<Float>(m_row_cdf, first + j, active),
+              lo = dr::gather<Float>(m_row_cdf, first + j - 1, active && j > 0u);
+        return { j, dr::select(hi > lo, (y - lo) / (hi - lo), 0.5f) };
+    }
+
     /// A trimmed figure's sample: an entry by its share of the area, a point
     /// uniform in it (a triangle folds the square's far half onto its near one).
     std::pair<ParameterPoint, Float> sample_entry(const Interaction &I, const Point2f &sample,
@@ -427,6 +473,8 @@ private:
     static constexpr uint32_t EntryFields = 7;  ///< a, e1, e2, triangle
 
     DiscreteDistribution<Float> m_distr;  ///< over cells, or a trimmed figure's entries
+    DiscreteDistribution<Float> m_rows;   ///< untrimmed: over rows (surface, i)
+    FloatStorage m_row_cdf;               ///< untrimmed: per row, the cumulative share of its cells
     int m_per_side = 0;
     bool m_trimmed = false;
     FloatStorage m_geometry, m_entry_rho, m_cell_rho;
