@@ -64,6 +64,8 @@ def mover(kind, sc):
 
 
 ONLY_INDIRECT = False
+LEAF_SAMPLES = 0
+X_SLICES = 0
 
 
 def integrator(name, guiding, seed_spp, only_indirect=False):
@@ -73,6 +75,10 @@ def integrator(name, guiding, seed_spp, only_indirect=False):
     it = mi.load_dict(d)
     if seed_spp:
         it.proj_seed_spp = seed_spp
+    if LEAF_SAMPLES:  # the octree's uniform samples per leaf (256)
+        it.octree_extra_leaf_sample = LEAF_SAMPLES
+    if X_SLICES:  # the octree's first cut along the direction (100 slices)
+        it.octree_highres_x_slices = X_SLICES
     return it
 
 
@@ -115,7 +121,7 @@ def central(kind, res, spp, h, seed):
 
 
 def main():
-    global ONLY_INDIRECT
+    global ONLY_INDIRECT, LEAF_SAMPLES, X_SLICES
     ap = argparse.ArgumentParser()
     ap.add_argument("--res", type=int, default=32)
     ap.add_argument("--spp", type=int, default=128)
@@ -128,8 +134,10 @@ def main():
     ap.add_argument("--h", type=float, default=0.01)
     ap.add_argument("--forward", action="store_true")
     ap.add_argument("--only-indirect", action="store_true", help="sppc = sppp = 0")
+    ap.add_argument("--leaf-samples", type=int, default=0, help="octree_extra_leaf_sample (0: 256)")
+    ap.add_argument("--x-slices", type=int, default=0, help="octree_highres_x_slices (0: 100)")
     a = ap.parse_args()
-    ONLY_INDIRECT = a.only_indirect
+    ONLY_INDIRECT, LEAF_SAMPLES, X_SLICES = a.only_indirect, a.leaf_samples, a.x_slices
     for kind in a.shapes.split(","):
         modes = [("bwd", backward)] + ([("fwd", lambda *x: forward(*x).mean())] if a.forward else [])
         for mode, run in modes:
