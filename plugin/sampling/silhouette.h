@@ -181,8 +181,8 @@ public:
 
     /// The silhouette seen from `viewpoint` next to the point si
     /// (primitive_silhouette_projection): the contour reached from si.uv by
-    /// Newton's method along the gradient of g, or the nearest perimeter edge
-    /// of si's surface.
+    /// Newton's method along the surface gradient of g, or the nearest
+    /// perimeter edge of si's surface.
     SilhouetteSample3f project(const Point3f &viewpoint, const SurfaceInteraction3f &si,
                                uint32_t flags, const Theta &theta, const Shape *shape,
                                Mask active) const {
@@ -383,12 +383,18 @@ private:
         return dr::gather<UInt32>(m_flags, surface, active);
     }
 
+    /// G^-1 x for the first fundamental form G: a gradient in (u, v) raised
+    /// to the direction of steepest ascent on the surface.
+    static Vector2f metric_gradient(const WorldJets &J, const Vector2f &x) {
+        Float A = dr::squared_norm(J.fu), B = dr::dot(J.fu, J.fv), C = dr::squared_norm(J.fv);
+        Float inv_det = dr::rcp(A * C - B * B);
+        return { (C * x.x() - B * x.y()) * inv_det, (A * x.y() - B * x.x()) * inv_det };
+    }
+
     /// (a, b) with a F_u + b F_v = x, for x in the tangent plane (the
     /// chart's normal equations; the normal part of x drops out).
     static Vector2f tangent_coordinates(const WorldJets &J, const Vector3f &x) {
-        Float A = dr::squared_norm(J.fu), B = dr::dot(J.fu, J.fv), C = dr::squared_norm(J.fv);
-        Float xu = dr::dot(J.fu, x), xv = dr::dot(J.fv, x), inv_det = dr::rcp(A * C - B * B);
-        return { (C * xu - B * xv) * inv_det, (A * xv - B * xu) * inv_det };
+        return metric_gradient(J, Vector2f(dr::dot(J.fu, x), dr::dot(J.fv, x)));
     }
 
     /// The second fundamental form (n . F_uu, n . F_uv, n . F_vv).
@@ -410,9 +416,9 @@ private:
         return { g, Vector2f(gu, gv) };
     }
 
-    /// Newton's method on g from q, along w or along the gradient (towards
-    /// the centre of the ranges where g has no slope: the contour lies every
-    /// way from a pole that faces the viewpoint). A parameter that does not
+    /// Newton's method on g from q, along w or along the gradient on the
+    /// surface (towards the centre of the ranges where g has no slope: the
+    /// contour lies every way from a pole that faces the viewpoint). A parameter that does not
     /// wrap is held inside its range, one that wraps is carried back into it.
     /// True where it ends on the contour.
     Mask to_contour(ParameterPoint &q, bool along_gradient, const Vector2f &w,
@@ -424,11 +430,18 @@ private:
         // A step goes at most a quarter of the chord (of the ranges)
         Float limit = along_gradient ? Float(0.25f) : 0.25f * dr::norm(w), g = 0.f;
         for (int k = 0;; ++k) {
-            auto [gk, grad] = contour(local(q, theta, active), viewpoint);
+            Local L = local(q, theta, active);
+            auto [gk, grad] = contour(L, viewpoint);
             g = gk;
             if (k == steps) break;
             Mask flat = along_gradient && !(dr::norm(grad * range) > 1e-3f);
-            Vector2f dir = along_gradient ? dr::select(flat, centre - Vector2f(q.u, q.v), grad) : w;
+            // The gradient on the surface (raised by the metric), not in the
+            // parameters: on a sphere it runs along the great circle through
+            // the viewpoint's axis, to the nearest contour point as Mitsuba's
+            // sphere projects; where the metric degenerates (a pole), grad
+            Vector2f up = metric_gradient(L.J, grad);
+            up = dr::select(dr::isfinite(up.x()) && dr::isfinite(up.y()), up, grad);
+            Vector2f dir = along_gradient ? dr::select(flat, centre - Vector2f(q.u, q.v), up) : w;
             Float reach = limit / (along_gradient ? dr::norm(dir / range) : dr::norm(dir));
             Float t = -g / dr::dot(grad, dir);  // +-inf or NaN without slope: the reach
             t = dr::select(dr::abs(t) < reach, t, dr::copysign(reach, t));
