@@ -8,7 +8,9 @@ The guiding estimates each octree leaf's mass from a few uniform samples of the
 boundary sample space and drops the leaves that saw none. The vector sphere's
 points of [0, 1]^2 were once cells in slivers 1/4096 wide (area_sampling.h):
 the octree could not resolve them and two thirds of the gradient went missing
-(measured -0.00077 against -0.00239 by central differences at 24 px).
+(measured -0.00077 against -0.00239 by central differences at 24 px). The
+projection of guiding rays onto the contour (silhouette.h) also steps along the
+gradient on the surface now, as Mitsuba's sphere projects.
 
 CI runs it scaled down; `VECSURF_FULL=1` runs the suite's 128 x 128 pixels at
 128 spp backward (docs/differentiable.md quotes both).
@@ -48,7 +50,7 @@ def test_occluder_shadow_gradient_matches_central_differences(integrator, centra
     """Backward d(mean)/dx with octree guiding: the vector occluder's error
     against central differences at most the built-in sphere's plus 0.2 (both
     lose a little mass at these settings), and under 0.3. Measured at 16 px,
-    proj_seed_spp 512: built-in -0.00249, vector -0.00219, before the fix
+    proj_seed_spp 512: built-in -0.00249, vector -0.00273, before the fix
     +0.00035, central differences -0.0026."""
     mi.set_variant("llvm_ad_rgb")
     sg.X_SLICES = X_SLICES

@@ -60,6 +60,7 @@ def mover(kind, sc):
     def set_x(x):
         params[key] = mi.Transform4f().translate(mi.Vector3f(x, 0, 0)) @ base
         params.update()
+    set_x.params = params
     return set_x
 
 
@@ -90,6 +91,7 @@ def attached(kind, res, name, guiding, seed_spp):
     theta = mi.Float(0.0)
     dr.enable_grad(theta)
     set_x(theta)
+    attached.params = set_x.params
     return sc, it, theta
 
 
@@ -103,9 +105,12 @@ def backward(kind, res, spp, name, guiding, seed, seed_spp):
 
 def forward(kind, res, spp, name, guiding, seed, seed_spp):
     sc, it, theta = attached(kind, res, name, guiding, seed_spp)
-    dr.forward(theta, dr.ADFlag.ClearEdges)
-    img = it.render_forward(sc, seed=seed, spp=spp, params=theta)
-    return np.array(dr.detach(img), dtype=np.float64)
+    # through mi.render's custom op (render_forward after dr.forward(theta,
+    # ClearEdges), as the suite calls it, fails here on an edge outside its
+    # dr.isolate_grad() scope, the built-in sphere alike)
+    img = mi.render(sc, params=attached.params, integrator=it, seed=seed, spp=spp)
+    dr.forward(theta)
+    return np.array(dr.grad(img), dtype=np.float64)
 
 
 def central(kind, res, spp, h, seed):
