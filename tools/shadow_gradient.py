@@ -16,7 +16,6 @@ import argparse
 import time
 
 import drjit as dr
-dr.set_thread_count(1)
 import mitsuba as mi
 import numpy as np
 
@@ -141,7 +140,13 @@ def main():
     ap.add_argument("--only-indirect", action="store_true", help="sppc = sppp = 0")
     ap.add_argument("--leaf-samples", type=int, default=0, help="octree_extra_leaf_sample (0: 256)")
     ap.add_argument("--x-slices", type=int, default=0, help="octree_highres_x_slices (0: 100)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="Dr.Jit's threads (0: all cores; 1 leaves a shared machine's other core free)")
     a = ap.parse_args()
+    if a.threads:
+        # here, not at import: the test suite imports this module, and one thread
+        # for the whole suite leaves Mitsuba's EXR writer waiting forever
+        dr.set_thread_count(a.threads)
     ONLY_INDIRECT, LEAF_SAMPLES, X_SLICES = a.only_indirect, a.leaf_samples, a.x_slices
     for kind in a.shapes.split(","):
         modes = [("bwd", backward)] + ([("fwd", lambda *x: forward(*x).mean())] if a.forward else [])
