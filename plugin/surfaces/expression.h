@@ -60,6 +60,14 @@ struct Instr {
 /// Which instructions evaluate() runs.
 enum class Pass { All, WithoutV, WithV };
 
+/// An instruction with no operand (a, b unused).
+inline bool is_leaf(Op op) { return op == Op::Const || op == Op::U || op == Op::V || op == Op::Param; }
+/// An instruction that reads b as well as a.
+inline bool reads_b(Op op) {
+    return op == Op::Add || op == Op::Sub || op == Op::Mul || op == Op::Div || op == Op::Pow ||
+           op == Op::Atan2 || op == Op::Min || op == Op::Max;
+}
+
 /// The maximum number of distinct nodes a surface may have (keeps the
 /// evaluator's registers on the stack: no allocation in the inner loop).
 constexpr size_t MaxInstructions = 1024;
@@ -89,13 +97,8 @@ struct Program {
         uses_v.assign(code.size(), 0);
         for (size_t i = 0; i < code.size(); ++i) {
             const Instr &in = code[i];
-            bool binary = in.op == Op::Add || in.op == Op::Sub || in.op == Op::Mul ||
-                          in.op == Op::Div || in.op == Op::Pow || in.op == Op::Atan2 ||
-                          in.op == Op::Min || in.op == Op::Max;
-            bool leaf = in.op == Op::Const || in.op == Op::U || in.op == Op::V ||
-                        in.op == Op::Param;
             uses_v[i] = in.op == Op::V ||
-                        (!leaf && (uses_v[in.a] || (binary && uses_v[in.b])));
+                        (!is_leaf(in.op) && (uses_v[in.a] || (reads_b(in.op) && uses_v[in.b])));
         }
         make_schedule();
     }
@@ -119,11 +122,8 @@ private:
         std::vector<uint8_t> read(n, 0);
         for (uint32_t o : out) read[o] = 1;
         for (const Instr &in : code) {
-            bool leaf = in.op == Op::Const || in.op == Op::U || in.op == Op::V || in.op == Op::Param;
-            bool binary = in.op == Op::Add || in.op == Op::Sub || in.op == Op::Mul || in.op == Op::Div ||
-                          in.op == Op::Pow || in.op == Op::Atan2 || in.op == Op::Min || in.op == Op::Max;
-            if (!leaf) read[in.a] = 1;
-            if (binary) read[in.b] = 1;
+            if (!is_leaf(in.op)) read[in.a] = 1;
+            if (reads_b(in.op)) read[in.b] = 1;
         }
         for (auto &s : schedule) s.clear();
         for (uint32_t i = 0; i < n; ++i) {
