@@ -42,7 +42,7 @@ function(vecsurf_plugin name)
     MI_ENABLE_LLVM=1 MI_ENABLE_CUDA=1 MI_ENABLE_EMBREE=1 MI_ENABLE_AUTODIFF=1
     LITTLE_ENDIAN NDEBUG)
   target_link_libraries(${name} PRIVATE
-    "${MI_DIR}/libmitsuba.so" "${DR_DIR}/libdrjit-core.so" "${DR_DIR}/libdrjit-extra.so")
+    "${MI_DIR}/libmitsuba.so" "${DR_DIR}/libdrjit-core.so" "${DR_DIR}/libdrjit-extra.so" ${CMAKE_DL_LIBS})
   install(TARGETS ${name} LIBRARY DESTINATION vecsurf/plugins)
 endfunction()
 
@@ -58,7 +58,7 @@ if(VECSURF_REPLAY)
   set_target_properties(vecsurf_replay PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
   target_include_directories(vecsurf_replay PRIVATE plugin "${DR_DIR}/include")
   target_compile_options(vecsurf_replay PRIVATE -O3 -march=haswell -fno-strict-aliasing -fno-math-errno)
-  target_link_libraries(vecsurf_replay PRIVATE Threads::Threads)
+  target_link_libraries(vecsurf_replay PRIVATE Threads::Threads ${CMAKE_DL_LIBS})
   target_compile_definitions(vecsurf_replay PRIVATE VECSURF_SEED_LOG)
   if(VECSURF_REPLAY_COUNTERS)
     target_compile_definitions(vecsurf_replay PRIVATE VECSURF_COUNTERS)

@@ -15,6 +15,7 @@
 #include "sampling/solid_angle.h"
 #include "tree/surface_bounds.h"
 #include "tree/tree_cache.h"
+#include "surfaces/compiled_formula.h"
 #include "surfaces/surface_properties.h"
 
 NAMESPACE_BEGIN(mitsuba)
@@ -148,6 +149,14 @@ where it cannot decide), so that the hit is the nearest root on any C^1 surface
      quadtree of parameter cells walked by importance, exact density; see
      ``sampling/solid_angle.h``). ``area``: Mitsuba's conversion of positions sampled
      by area. A CAD part samples by area. (Default: ``solid_angle``)
+
+ * - compile_formula
+   - |bool|
+   - Evaluate F, F_u, F_v in the ray intersection through native code compiled
+     at load time by the LLVM that Dr.Jit loads (``surfaces/compiled_formula.h``;
+     checked against the interpreter before use). |false|, or no LLVM 16 or newer:
+     the expression interpreter. ``str(shape)`` says which (``formula = ...``).
+     (Default: |true|)
 
  * - traversal_only
    - |bool|
@@ -298,6 +307,7 @@ public:
                   "(the default) or \"area\"", emitter_sampling);
         m_sample_solid_angle = emitter_sampling == "solid_angle";
         m_figure = read_figure(props, "vectorsurface");
+        compile_formulas(props.get<bool>("compile_formula", true));
         for (double c : m_figure.constant_values()) m_constants.push_back(Float((ScalarFloat) c));
         for (Float &c : m_constants) dr::make_opaque(c);  // an edit must not recompile kernels
         read_tree_parameters(props);
@@ -316,6 +326,24 @@ public:
     // =============================================================
     //! @{ \name Construction: the surface language and the tree
     // =============================================================
+
+    /// Native code for every expression surface (compiled_formula.h), or the
+    /// interpreter where that is asked for or LLVM cannot give it.
+    void compile_formulas(bool compile) {
+        m_formula = compile ? "" : "interpreted (compile_formula = false)";
+        size_t compiled = 0, expressions = 0;
+        for (auto &s : m_figure.surfaces) {
+            if (s.is_patch) continue;
+            ++expressions;
+            std::string why;
+            if (compile && vecsurf::compile_formula(s, &why)) ++compiled;
+            else if (compile) m_formula = "interpreted (" + why + ")";
+            if (compile && !s.program.native && why.find("disagreed") != std::string::npos)
+                Log(Warn, "vectorsurface: %s", why);
+        }
+        if (expressions == 0) m_formula = "none (Bezier patches)";
+        else if (compiled == expressions) m_formula = vecsurf::FormulaCompiler::get().status();
+    }
 
     void read_tree_parameters(const Properties &props) {
         m_params.gamma = props.get<ScalarFloat>("gamma", (ScalarFloat) std::ldexp(1.0, -10));
@@ -896,6 +924,7 @@ public:
         std::ostringstream oss;
         oss << "VectorSurface[" << std::endl
             << figure_string()
+            << "  formula = " << m_formula << "," << std::endl
             << "  gamma = " << m_params.gamma << "," << std::endl
             << "  min_distance = " << m_min_distance_used
             << (m_explicit_min_distance ? "" : " (default)")
@@ -1078,6 +1107,7 @@ private:
     vecsurf::Box m_surface_bounds;  ///< what bbox() reports
     typename FigureInteraction<Float, Spectrum>::Options m_options;
     bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)
+    std::string m_formula;          ///< how F is evaluated: compiled, or why interpreted
 
     MI_TRAVERSE_CB(Base)
 };

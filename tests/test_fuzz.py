@@ -1,8 +1,10 @@
 """A fuzz of the surface language (issue 17): random expressions over every
 function, with random ranges (some reversed, some tiny), each loaded in a
-worker process. No crash, no hang, every load within 10 s, and every refusal
-names the plugin and its cause. CI runs 400 of them at a coarse gamma; the
-whole fuzz is `python -m vecsurf fuzz --count 10000` at the defaults."""
+worker process. No crash, no hang, every load within 10 s, every refusal
+names the plugin and its cause, and every formula that loads runs as native
+code (compiled_formula.h checked it against the interpreter). CI runs 400 of
+them at a coarse gamma; the whole fuzz is `python -m vecsurf fuzz --count
+10000` at the defaults."""
 
 import re
 import textwrap

@@ -24,6 +24,7 @@
 
 #include "tree/tree_builder.h"
 #include "trace/tree_traversal.h"
+#include "surfaces/compiled_formula.h"
 
 #include <algorithm>
 #include <chrono>
@@ -52,6 +53,10 @@ Surface expression(const char *x, const char *y, const char *z, double u1, doubl
     s.v_min = 0;
     s.v_max = v1;
     s.detect_edges();
+    // VECSURF_INTERPRET=1: the interpreter, for comparison
+    std::string why;
+    if (!std::getenv("VECSURF_INTERPRET") && !compile_formula(s, &why))
+        std::fprintf(stderr, "formula interpreted: %s\n", why.c_str());
     return s;
 }
 

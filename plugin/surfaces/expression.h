@@ -85,6 +85,10 @@ struct Program {
     /// fused products and sums read, and without the second of each sin/cos
     /// pair (its partner writes it). Empty: every instruction runs.
     std::array<std::vector<uint32_t>, 3> schedule;
+    /// The first-order evaluation as native code (compiled_formula.h): F, F_u,
+    /// F_v placed by the 3 x 4 `to_world`, written to out[9]; null: interpreted
+    using Native = void (*)(double u, double v, const double *params, const double *to_world, double *out);
+    Native native = nullptr;
     size_t size() const { return code.size(); }
     /// Twice differentiable wherever it is defined: no abs, min, max.
     bool smooth() const {

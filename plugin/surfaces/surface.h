@@ -205,6 +205,7 @@ struct Surface {
 
     /// World-space F, F_u, F_v at (u, v).
     SurfacePoint eval(double u, double v) const {
+        if (program.native) return eval_native(u, v);
         using J = ScalarJet;
         J out[3];
         if (program.size() <= StackRegisters) {
@@ -219,6 +220,20 @@ struct Surface {
         return to_world_point(out);
     }
     static constexpr size_t StackRegisters = 48;
+
+    /// The same through the compiled formula (compiled_formula.h).
+    SurfacePoint eval_native(double u, double v) const {
+        double out[9];
+        program.native(wrap(u, wrap_u, u_min, u_max), wrap(v, wrap_v, v_min, v_max), program.params.data(),
+                       &to_world[0][0], out);
+        SurfacePoint s;
+        for (int a = 0; a < 3; ++a) {
+            s.p[a] = out[a];
+            s.fu[a] = out[3 + a];
+            s.fv[a] = out[6 + a];
+        }
+        return s;
+    }
 
     /// Enclosures of F, F_u, F_v over [u0, u1] x [v0, v1] (unwrapped: a
     /// rectangle across the seam of a wrapping parameter is evaluated in its
@@ -523,6 +538,7 @@ struct Surface {
 
     /// The same, with registers supplied by the caller.
     SurfacePoint eval(double u, double v, ScalarJet *regs) const {
+        if (program.native) return eval_native(u, v);
         ScalarJet out[3];
         eval_object(u, v, regs, out);
         return to_world_point(out);

@@ -34,6 +34,7 @@ inline bool vecsurf_reserved(std::string_view name) {
         // vectorsurface's classification tree
         "gamma", "min_distance", "max_depth", "neighbors", "split", "max_normal_angle",
         "max_samples", "accuracy_source", "compute_all", "traversal_only", "emitter_sampling",
+        "compile_formula",
         // vectormesh's tessellation
         "u_res", "v_res", "chord_error", "max_triangles"
     };

@@ -71,11 +71,13 @@ for line in sys.stdin:
     shape = json.loads(line)
     t0 = time.perf_counter()
     try:
-        mi.load_dict(dict(shape, type="vectorsurface"))
+        s = mi.load_dict(dict(shape, type="vectorsurface"))
         status, msg = "loaded", ""
+        formula = [l.strip() for l in str(s).splitlines() if l.strip().startswith("formula =")][0]
     except Exception as e:
-        status, msg = "refused", str(e)
-    print(json.dumps({"status": status, "seconds": time.perf_counter() - t0, "message": msg}), flush=True)
+        status, msg, formula = "refused", str(e), ""
+    print(json.dumps({"status": status, "seconds": time.perf_counter() - t0, "message": msg,
+                      "formula": formula}), flush=True)
 """
 
 
@@ -96,7 +98,9 @@ def run_fuzz(count: int, seed: int = 0, gamma: float | None = None, batch: int =
             problems.append(("hang", part[0], f"batch from {b} still running after "
                              f"{time.perf_counter() - t0:.0f} s"))
             continue
-        lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+        # (a line may begin with the colour reset of a warning printed before it)
+        lines = [json.loads(x[x.index("{"):]) for x in r.stdout.splitlines()
+                 if x.rstrip().endswith("}") and "{" in x]
         if r.returncode != 0 or len(lines) != len(part):
             bad = part[len(lines)] if len(lines) < len(part) else part[-1]
             problems.append(("crash", bad, r.stderr[-2000:]))
@@ -106,6 +110,10 @@ def run_fuzz(count: int, seed: int = 0, gamma: float | None = None, batch: int =
                 problems.append(("slow", shape, f"{res['seconds']:.1f} s"))
             if res["status"] == "refused" and not _names_cause(res["message"]):
                 problems.append(("unclear", shape, res["message"]))
+            # Every formula that loads runs as native code (compiled_formula.h checks
+            # it against the interpreter: random expressions over every function)
+            if res["status"] == "loaded" and "compiled" not in res.get("formula", ""):
+                problems.append(("interpreted", shape, res["formula"]))
     return results, problems
 
 
