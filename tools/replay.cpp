@@ -14,7 +14,13 @@
     what the callback costs, per ray.
 
         cmake -S . -B build -DVECSURF_REPLAY=ON && ninja -C build vecsurf_replay
-        build/vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt]
+        build/vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt] [--dump FILE]
+
+    With --dump FILE it also writes the rays, the walk's wide nodes, the
+    leaves' pieces, the callback's t per ray (inf: no hit) and the floor's
+    Newton seeds to FILE, for tools/wavefront.py (the walk and Newton as one
+    Dr.Jit kernel): a list of named arrays, each `name\0`, a dtype
+    `f4|f8|i4|u1\0`, a uint64 count, then the values (little-endian).
 
     Built with -DVECSURF_COUNTERS (CMake: VECSURF_REPLAY_COUNTERS=ON) it also
     prints, per ray of each kind, what the iteration did (docs/performance.md).
@@ -29,6 +35,7 @@
 #include <chrono>
 #include <limits>
 #include <cstdio>
+#include <cstring>
 #include <random>
 #include <string>
 #include <tuple>
@@ -154,6 +161,98 @@ __attribute__((noinline)) size_t walk_alone(const TreeTraversal &tr, const std::
     return hits;
 }
 
+/* The walk's wide nodes and leaves are TreeTraversal's own (private: the
+   plugin keeps them to itself); the dump reads them through the one access
+   path C++ leaves open, a pointer to member named in an explicit
+   instantiation (where access is not checked). */
+template <typename Tag, typename Tag::type M> struct Steal {
+    friend typename Tag::type member(Tag) { return M; }
+};
+struct NodesOf { using type = std::vector<WideNode> TreeTraversal::*; friend type member(NodesOf); };
+struct LeavesOf { using type = std::vector<LeafPiece> TreeTraversal::*; friend type member(LeavesOf); };
+struct RootOf { using type = int32_t TreeTraversal::*; friend type member(RootOf); };
+template struct Steal<NodesOf, &TreeTraversal::m_nodes>;
+template struct Steal<LeavesOf, &TreeTraversal::m_leaves>;
+template struct Steal<RootOf, &TreeTraversal::m_root>;
+
+/// One named array of the dump.
+template <typename T> void put(FILE *f, const char *name, const char *dtype, const std::vector<T> &a) {
+    fwrite(name, 1, strlen(name) + 1, f);
+    fwrite(dtype, 1, strlen(dtype) + 1, f);
+    uint64_t n = a.size();
+    fwrite(&n, sizeof n, 1, f);
+    fwrite(a.data(), sizeof(T), a.size(), f);
+}
+
+/// The rays, the walk's tree and the callback's answers (--dump; tools/wavefront.py).
+void dump(const char *path, const Tree &T, const TreeTraversal &tr, const std::vector<Ray> &rays,
+          const std::vector<NewtonSeed> &seeds) {
+    FILE *f = fopen(path, "wb");
+    if (!f) {
+        perror(path);
+        exit(1);
+    }
+    std::vector<double> o, d, maxt, t;
+    std::vector<uint8_t> any;
+    std::vector<int32_t> kind;
+    for (const Ray &q : rays) {
+        for (int a = 0; a < 3; ++a) {
+            o.push_back(q.ray.o[a]);
+            d.push_back(q.ray.d[a]);
+        }
+        maxt.push_back(q.ray.maxt);
+        any.push_back(q.any_hit);
+        kind.push_back(q.kind);
+        t.push_back(tr.intersect(q.ray, q.any_hit).t);
+    }
+    put(f, "ray_o", "f8", o);
+    put(f, "ray_d", "f8", d);
+    put(f, "ray_maxt", "f8", maxt);
+    put(f, "ray_any_hit", "u1", any);
+    put(f, "ray_kind", "i4", kind);
+    put(f, "callback_t", "f8", t);
+    std::vector<float> bound;
+    std::vector<int32_t> child;
+    for (const WideNode &n : tr.*member(NodesOf())) {
+        for (int k = 0; k < 6; ++k) bound.insert(bound.end(), n.bound[k], n.bound[k] + WideNode::Width);
+        child.insert(child.end(), n.child, n.child + WideNode::Width);
+    }
+    put(f, "node_bound", "f4", bound);  // [node][lo x, y, z, hi x, y, z][8]
+    put(f, "node_child", "i4", child);  // >= 0 a node, < 0 the leaf -1 - child, INT_MIN empty
+    put(f, "root", "i4", std::vector<int32_t>{ tr.*member(RootOf()) });
+    std::vector<int32_t> leaf_piece;
+    std::vector<double> leaf_box;  // the domain's box grown by the margin
+    for (const LeafPiece &lp : tr.*member(LeavesOf())) {
+        leaf_piece.push_back((int32_t) lp.piece);
+        Box b = T.domains[lp.domain].box.expanded(T.margin);
+        for (int a = 0; a < 3; ++a) leaf_box.push_back(b.lo[a]);
+        for (int a = 0; a < 3; ++a) leaf_box.push_back(b.hi[a]);
+    }
+    put(f, "leaf_piece", "i4", leaf_piece);
+    put(f, "leaf_box", "f8", leaf_box);
+    /* A piece: its rectangle u0 u1 v0 v1, F F_u F_v at the centre, F_uu F_uv
+       F_vv (the seed's model), n0 h0 h1 (its slab), its aabb lo, hi */
+    std::vector<double> piece;
+    for (const Piece &p : T.pieces) {
+        double row[] = { p.u0, p.u1, p.v0, p.v1,
+                         p.pc.x, p.pc.y, p.pc.z, p.fu.x, p.fu.y, p.fu.z, p.fv.x, p.fv.y, p.fv.z,
+                         p.fuu.x, p.fuu.y, p.fuu.z, p.fuv.x, p.fuv.y, p.fuv.z, p.fvv.x, p.fvv.y, p.fvv.z,
+                         p.n0.x, p.n0.y, p.n0.z, p.h0, p.h1,
+                         p.aabb.lo[0], p.aabb.lo[1], p.aabb.lo[2], p.aabb.hi[0], p.aabb.hi[1], p.aabb.hi[2] };
+        piece.insert(piece.end(), std::begin(row), std::end(row));
+    }
+    put(f, "piece", "f8", piece);  // [piece][33]
+    put(f, "margin_scale", "f8", std::vector<double>{ T.margin, T.scale });
+    std::vector<double> seed;  // [seed][o, d, e1, e2, maxt, u, v]: where the iteration started Newton
+    for (const NewtonSeed &q : seeds) {
+        double row[] = { q.o.x, q.o.y, q.o.z, q.d.x, q.d.y, q.d.z, q.e1.x, q.e1.y, q.e1.z,
+                         q.e2.x, q.e2.y, q.e2.z, q.maxt, q.u, q.v };
+        seed.insert(seed.end(), std::begin(row), std::end(row));
+    }
+    put(f, "seed", "f8", seed);
+    fclose(f);
+}
+
 /// The closed forms of the torus and the sphere: F, F_u, F_v, written out.
 struct ClosedForm {
     bool torus;
@@ -214,6 +313,14 @@ __attribute__((noinline)) size_t newton_floor(const ClosedForm &F, const std::ve
 } // namespace
 
 int main(int argc, char **argv) {
+    const char *dump_path = nullptr;  // --dump FILE, anywhere on the line
+    for (int i = 1; i + 1 < argc; ++i)
+        if (!strcmp(argv[i], "--dump")) {
+            dump_path = argv[i + 1];
+            for (int j = i; j + 2 <= argc; ++j) argv[j] = argv[j + 2];
+            argc -= 2;
+            break;
+        }
     const std::string which = argc > 1 ? argv[1] : "torus";
     const int repeats = argc > 2 ? std::max(1, atoi(argv[2])) : 5;
     std::vector<Surface> S;
@@ -233,7 +340,7 @@ int main(int argc, char **argv) {
             S.push_back(q);
         }
     } else {
-        fprintf(stderr, "usage: vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt]\n");
+        fprintf(stderr, "usage: vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt] [--dump FILE]\n");
         return 2;
     }
     Vec3 lo, hi;
@@ -282,12 +389,14 @@ int main(int argc, char **argv) {
     }
     std::sort(walk.begin(), walk.end());
     printf("the walk alone (every leaf entered, no piece tried) %.1f ms\n", walk[walk.size() / 2] * 1e3);
-    if (which == "teapot") return 0;
+    if (which == "teapot" && !dump_path) return 0;
     // The seeds of one replay of every kind, then the closed-form Newton from them
     std::vector<NewtonSeed> seeds;
     newton_seeds = &seeds;
     for (int k = 0; k < Kinds; ++k) replay_kind(tr, rays, k);
     newton_seeds = nullptr;
+    if (dump_path) dump(dump_path, T, tr, rays, seeds);
+    if (which == "teapot") return 0;
     ClosedForm F{ which == "torus" };
     std::vector<double> floor;
     size_t floor_hits = 0;
