@@ -228,6 +228,41 @@ KLEIN = {"type": "vectorsurface",
          "u_max": "2*pi", "v_max": "2*pi", "a": 2.0}
 
 
+@pytest.mark.parametrize("spawned", [False, True], ids=["from-afar", "from-the-silhouette"])
+def test_silhouette_rays_against_the_closed_form(variant_llvm, spawned):
+    """Rays in the tangent plane of the unit sphere, passing 1e-5 to 1e-2 off it on
+    either side: from afar, and spawned at the tangent point itself as the projective
+    integrators cast their silhouette samples (proved at the point where they pass
+    closest, domain_iteration.h). Hit or miss and t as the quadratic says, but where
+    the gap is within float resolution of the rays."""
+    rng = np.random.default_rng(23)
+    n = 20000
+    c = rng.normal(size=(n, 3))
+    c /= np.linalg.norm(c, axis=1, keepdims=True)          # the tangent point's normal
+    d = np.cross(c, rng.normal(size=(n, 3)))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)          # in the tangent plane
+    gap = 10.0 ** rng.uniform(-5, -2, n) * rng.choice([-1.0, 1.0], n)
+    p = c * (1 + gap)[:, None]
+    o = (p if spawned else p - 3 * d).astype(np.float32)
+    d = d.astype(np.float32)
+    scene = mi.load_dict({"type": "scene", "s": SPHERE})
+    valid, t, _, _, _ = trace(scene, o, d)
+    hit, t_true, _ = sphere_hits(o, d)
+    # the float32 ray's own gap: the distance of its line from the centre, less 1
+    o64, d64 = o.astype(np.float64), d.astype(np.float64)
+    d64 /= np.linalg.norm(d64, axis=1, keepdims=True)
+    along = np.sum(o64 * d64, axis=1)
+    line_gap = np.linalg.norm(o64 - along[:, None] * d64, axis=1) - 1
+    if spawned:  # a root within Mitsuba's spawn offset of the origin is the origin's own
+        hit &= t_true > 1e-4
+    clear = np.abs(line_gap) > 2e-6
+    assert clear.mean() > 0.9
+    assert np.count_nonzero((valid != hit) & clear) == 0
+    both = valid & hit & clear
+    assert both.sum() > 1000
+    assert np.abs(t[both] - t_true[both]).max() < 2e-6
+
+
 def test_self_intersecting_surface_nearest_hit(variant_llvm):
     """The Klein bottle's figure-8 immersion crosses itself: against a fine mesh
     of it (chord error 1e-5 of its size), the vector surface returns the nearest

@@ -142,11 +142,9 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
     return rays;
 }
 
-/// One replay of the rays of one kind: how many, how many hit. Not inlined,
-/// so that a profiler can count it alone (`valgrind --tool=callgrind
-/// --toggle-collect='*replay_kind*'`).
-__attribute__((noinline)) std::pair<size_t, size_t> replay_kind(const TreeTraversal &tr, const std::vector<Ray> &rays,
-                                                               int kind) {
+/// One replay of the rays of one kind: how many, how many hit.
+inline __attribute__((always_inline)) std::pair<size_t, size_t> replay(const TreeTraversal &tr,
+                                                                      const std::vector<Ray> &rays, int kind) {
     size_t n = 0, hits = 0;
     for (const Ray &q : rays)
         if (q.kind == kind) {
@@ -154,6 +152,49 @@ __attribute__((noinline)) std::pair<size_t, size_t> replay_kind(const TreeTraver
             ++n;
         }
     return { n, hits };
+}
+
+/// The bench's rays of one kind. Not inlined, so that a profiler can count
+/// it alone (`valgrind --tool=callgrind --toggle-collect='*replay_kind*'`).
+__attribute__((noinline)) std::pair<size_t, size_t> replay_kind(const TreeTraversal &tr, const std::vector<Ray> &rays,
+                                                               int kind) {
+    return replay(tr, rays, kind);
+}
+
+/// Rays tangent to the figure at uniformly random parameter points, in a
+/// random direction of the tangent plane, moved off the surface along the
+/// normal by 1e-8 to 1e-3 of the tree's size (log-uniform, either side):
+/// what a silhouette sample of the projective integrators casts. Each is
+/// traced from 2 sizes back (nearest hit; any hit to 2 sizes beyond the
+/// point) and from the point itself, as the integrators spawn them from the
+/// silhouette (nearest hit; any hit to 2 sizes on).
+std::vector<Ray> grazing_rays(const std::vector<Surface> &S, const Tree &T, int n) {
+    std::vector<Ray> rays;
+    std::mt19937 rng(13);
+    std::uniform_real_distribution<double> U(0, 1);
+    while ((int) rays.size() < n) {
+        const Surface &s = S[std::min<size_t>(S.size() - 1, (size_t) (U(rng) * S.size()))];
+        SurfacePoint e = s.eval(s.u_min + U(rng) * (s.u_max - s.u_min), s.v_min + U(rng) * (s.v_max - s.v_min));
+        Vec3 nrm = cross(e.fu, e.fv);
+        if (!(norm(nrm) > 0) || !(norm(e.fu) > 0) || !(norm(e.fv) > 0)) continue;
+        nrm = unit(nrm);
+        double ph = 2 * M_PI * U(rng);
+        Vec3 d = unit(unit(e.fu) * std::cos(ph) + unit(e.fv) * std::sin(ph));
+        double off = std::pow(10.0, -8 + 5 * U(rng)) * T.scale * (U(rng) < 0.5 ? -1 : 1);
+        Vec3 p = e.p + nrm * off;
+        rays.push_back({ 0, false, { p - d * (2 * T.scale), d, 1e30 } });
+        rays.push_back({ 1, true, { p - d * (2 * T.scale), d, 4 * T.scale } });
+        rays.push_back({ 2, false, { p, d, 1e30 } });  // from the silhouette itself
+        rays.push_back({ 3, true, { p, d, 2 * T.scale } });
+    }
+    return rays;
+}
+
+/// The grazing rays of one kind (`--toggle-collect='*replay_grazing*'`; noipa:
+/// not folded into replay_kind, which has the same body).
+__attribute__((noinline, noipa)) std::pair<size_t, size_t> replay_grazing(const TreeTraversal &tr,
+                                                                        const std::vector<Ray> &rays, int kind) {
+    return replay(tr, rays, kind);
 }
 
 /// The walk alone (traversal_only: every leaf the ray enters, no piece
@@ -165,20 +206,6 @@ __attribute__((noinline)) size_t walk_alone(const TreeTraversal &tr, const std::
     for (const Ray &q : rays) hits += tr.intersect(q.ray, q.any_hit, only).valid();
     return hits;
 }
-
-/* The walk's wide nodes and leaves are TreeTraversal's own (private: the
-   plugin keeps them to itself); the dump reads them through the one access
-   path C++ leaves open, a pointer to member named in an explicit
-   instantiation (where access is not checked). */
-template <typename Tag, typename Tag::type M> struct Steal {
-    friend typename Tag::type member(Tag) { return M; }
-};
-struct NodesOf { using type = std::vector<WideNode> TreeTraversal::*; friend type member(NodesOf); };
-struct LeavesOf { using type = std::vector<LeafPiece> TreeTraversal::*; friend type member(LeavesOf); };
-struct RootOf { using type = int32_t TreeTraversal::*; friend type member(RootOf); };
-template struct Steal<NodesOf, &TreeTraversal::m_nodes>;
-template struct Steal<LeavesOf, &TreeTraversal::m_leaves>;
-template struct Steal<RootOf, &TreeTraversal::m_root>;
 
 /// One named array of the dump.
 template <typename T> void put(FILE *f, const char *name, const char *dtype, const std::vector<T> &a) {
@@ -218,16 +245,16 @@ void dump(const char *path, const Tree &T, const TreeTraversal &tr, const std::v
     put(f, "callback_t", "f8", t);
     std::vector<float> bound;
     std::vector<int32_t> child;
-    for (const WideNode &n : tr.*member(NodesOf())) {
+    for (const WideNode &n : tr.wide_nodes()) {
         for (int k = 0; k < 6; ++k) bound.insert(bound.end(), n.bound[k], n.bound[k] + WideNode::Width);
         child.insert(child.end(), n.child, n.child + WideNode::Width);
     }
     put(f, "node_bound", "f4", bound);  // [node][lo x, y, z, hi x, y, z][8]
     put(f, "node_child", "i4", child);  // >= 0 a node, < 0 the leaf -1 - child, INT_MIN empty
-    put(f, "root", "i4", std::vector<int32_t>{ tr.*member(RootOf()) });
+    put(f, "root", "i4", std::vector<int32_t>{ tr.root() });
     std::vector<int32_t> leaf_piece;
     std::vector<double> leaf_box;  // the domain's box grown by the margin
-    for (const LeafPiece &lp : tr.*member(LeavesOf())) {
+    for (const LeafPiece &lp : tr.leaves()) {
         leaf_piece.push_back((int32_t) lp.piece);
         Box b = T.domains[lp.domain].box.expanded(T.margin);
         for (int a = 0; a < 3; ++a) leaf_box.push_back(b.lo[a]);
@@ -359,8 +386,9 @@ int main(int argc, char **argv) {
     const std::vector<Ray> rays = trace_rays(S, T, tr, 60000);
     printf("%s: %zu rays, tree %lu bytes; median of %d replays, ns per ray\n", which.c_str(), rays.size(),
            (unsigned long) T.memory_bytes(), repeats);
-    double total = 0;
-    for (int k = 0; k < Kinds; ++k) {
+    // Time `replay` (median of the repeats) and print its line, and with
+    // counters what the iteration did per ray
+    auto measure = [&](const char *name, auto replay) {
         std::vector<double> times;
         size_t n = 0, hits = 0;
         for (int r = 0; r < repeats; ++r) {
@@ -368,23 +396,26 @@ int main(int argc, char **argv) {
             counters = Counters();
 #endif
             auto t0 = std::chrono::steady_clock::now();
-            std::tie(n, hits) = replay_kind(tr, rays, k);
+            std::tie(n, hits) = replay();
             times.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
         }
         std::sort(times.begin(), times.end());
         double med = times[times.size() / 2];
-        total += med;
-        printf("%-18s %7zu rays %7zu hits %8.1f\n", kinds[k], n, hits, med / std::max<size_t>(n, 1) * 1e9);
+        printf("%-18s %7zu rays %7zu hits %8.1f\n", name, n, hits, med / std::max<size_t>(n, 1) * 1e9);
 #if defined(VECSURF_COUNTERS)
         const Counters &c = counters;
         double N = std::max<size_t>(n, 1);
         printf("    per ray: pieces %.3f, Newton runs %.3f, evaluations %.3f (%.3f of them in %.3f searches); "
-               "proved by a tangent plane %.3f, by departure %.3f; whole rectangle: no root %.3f, at most one %.3f, unknown %.3f\n",
+               "proved by a tangent plane %.3f (where a grazing ray passes closest %.3f), by departure %.3f; whole rectangle: no root %.3f, at most one %.3f, unknown %.3f\n",
                c.pieces / N, c.newton / N, (c.evals + c.boxes) / N, c.boxes / N, c.searches / N,
-               (c.plane_settled + c.plane_nearest) / N, c.departed / N, c.excluded / N, (c.whole_unique + c.whole_at_most_one) / N,
-               c.whole_unknown / N);
+               (c.plane_settled + c.plane_nearest) / N, c.grazing / N, c.departed / N, c.excluded / N,
+               (c.whole_unique + c.whole_at_most_one) / N, c.whole_unknown / N);
+        printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f\n", c.graze_miss / N, c.graze_far / N, c.graze_other / N);
 #endif
-    }
+        return med;
+    };
+    double total = 0;
+    for (int k = 0; k < Kinds; ++k) total += measure(kinds[k], [&] { return replay_kind(tr, rays, k); });
     printf("all rays %.1f ms\n", total * 1e3);
     std::vector<double> walk;
     for (int r = 0; r < repeats; ++r) {
@@ -394,6 +425,14 @@ int main(int argc, char **argv) {
     }
     std::sort(walk.begin(), walk.end());
     printf("the walk alone (every leaf entered, no piece tried) %.1f ms\n", walk[walk.size() / 2] * 1e3);
+    {
+        /* Not in the bench's frame, and not in "all rays": the rays the
+           projective integrators cast at silhouettes (docs/differentiable.md) */
+        const std::vector<Ray> grazing = grazing_rays(S, T, 40000);
+        printf("grazing rays (tangent at a random point, passing 1e-8 to 1e-3 of the size off it, either side):\n");
+        const char *names[] = { "  nearest hit", "  any hit (shadow)", "  from it, nearest", "  from it, any hit" };
+        for (int k = 0; k < 4; ++k) measure(names[k], [&] { return replay_grazing(tr, grazing, k); });
+    }
     if (which == "teapot" && !dump_path) return 0;
     // The seeds of one replay of every kind, then the closed-form Newton from them
     std::vector<NewtonSeed> seeds;

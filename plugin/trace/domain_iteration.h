@@ -37,7 +37,9 @@ struct Counters {
              search_regular = 0, search_unknown_hit = 0,
              whole_unique = 0, whole_at_most_one = 0, whole_unknown = 0,
              plane_settled = 0, plane_nearest = 0, departed = 0,  ///< certificates
-             trimmed_away = 0;  ///< a root outside its face's trim
+             trimmed_away = 0,  ///< a root outside its face's trim
+             grazing = 0,       ///< settled at the point a grazing ray passes closest
+             graze_miss = 0, graze_far = 0, graze_other = 0;  ///< tried there: Newton found no root, the farther, another
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -317,6 +319,36 @@ private:
             }
         }
 
+        /* A ray grazing a convex piece (a silhouette ray of the projective
+           integrators): Newton's last point proves nothing there, the tangent
+           plane where the ray passes closest does. A miss: the piece keeps
+           below that plane, which the ray runs above. Two roots close
+           together, Newton having found the farther: the nearer one, from
+           the mirror image of Newton's root through the closest point, where
+           the ray enters and its tangent plane proves it the nearest */
+        if (pc.one_sided && pc.twice_differentiable && grazing(pr, pc)) {
+            Outcome at;
+            const bool from_last = st.evaluated && in_rect(pc, st.last_u, st.last_v);
+            const double t_mid = closest_point(pr, pc, from_last ? st.last_u : pc.cu(), from_last ? st.last_v : pc.cv(), at);
+#if defined(VECSURF_COUNTERS)
+            ++(!st.hit ? counters.graze_miss : st.t > t_mid ? counters.graze_far : counters.graze_other);
+#endif
+            if (!st.hit) {
+                Hit none = h;  // a root Newton found elsewhere stays one
+                if (nearest_by_tangent_plane(pr, pc, at, none, box_t)) {
+                    VECSURF_COUNT(grazing);
+                    return h.answer();
+                }
+            } else if (st.t > t_mid && in_rect(pc, at.last_u, at.last_v)) {
+                Hit nearer;
+                Outcome st2 = newton(pr, pc, { 2 * at.last_u - st.u, 2 * at.last_v - st.v }, box, nearer, 2.0);
+                if (st2.hit && st2.t < st.t && nearest_by_tangent_plane(pr, pc, st2, nearer, box_t)) {
+                    VECSURF_COUNT(grazing);
+                    return nearer;
+                }
+            }
+        }
+
         // The whole rectangle, from the enclosures the piece keeps: no formula evaluated
         if (st.root && in_rect(pc, st.u, st.v) && pc.twice_differentiable && one_to_one(pr, pc)) {
             VECSURF_COUNT(whole_at_most_one);
@@ -501,6 +533,55 @@ private:
             return true;
         }
         return false;
+    }
+
+    /// The ray runs within 20 degrees of the plane of the piece's mean
+    /// normal (whose own normals stay within max_normal_angle of it).
+    static bool grazing(const PreparedRay &pr, const Piece &pc) {
+        const double nd = dot(pr.ray.d, pc.n0);
+        const Vec3 n0(pc.n0);
+        return dot(n0, n0) > 0.5 && nd * nd < 0.117 * pr.len_d * pr.len_d;
+    }
+
+    /**
+     * Where the ray passes closest to the piece: the point of the rectangle
+     * whose tangent plane holds the ray's direction and whose normal meets
+     * the ray, H = (N . d, (F - o) . (N x d)) = 0 with N = F_u x F_v, by
+     * Newton with the piece's F'' at its centre in the Jacobian (converging
+     * fast on a piece small against the change of its curvature), kept in
+     * the rectangle. Writes F there to `at` (no root: `at.root` false) and
+     * returns the ray's t at its foot. Any point serves the proofs that
+     * follow (they bound F over the whole rectangle from it); this one makes
+     * them hold for rays down to rounding off the surface.
+     */
+    double closest_point(const PreparedRay &pr, const Piece &pc, double u, double v, Outcome &at) const {
+        const Surface &S = m_s[pc.surface];
+        const Vec3 &d = pr.ray.d;
+        const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
+        SurfacePoint e;
+        for (int it = 0; it < 8; ++it) {
+            VECSURF_COUNT(evals);
+            e = S.eval(u, v);
+            const Vec3 n = cross(e.fu, e.fv), nu = cross(fuu, e.fv) + cross(e.fu, fuv),
+                       nv = cross(fuv, e.fv) + cross(e.fu, fvv), w = e.p - pr.ray.o, nxd = cross(n, d);
+            const double h1 = dot(n, d), h2 = dot(w, nxd);
+            const double j11 = dot(nu, d), j12 = dot(nv, d), j21 = dot(e.fu, nxd) + dot(w, cross(nu, d)),
+                         j22 = dot(e.fv, nxd) + dot(w, cross(nv, d)), det = j11 * j22 - j12 * j21;
+            if (!(std::abs(det) > 0.0)) break;
+            const double du = (j12 * h2 - j22 * h1) / det, dv = (j21 * h1 - j11 * h2) / det;
+            const double nu_ = clamp(u + du, pc.u0, pc.u1), nv_ = clamp(v + dv, pc.v0, pc.v1);
+            const bool done = std::abs(nu_ - u) * norm(e.fu) + std::abs(nv_ - v) * norm(e.fv) <= 1e-13 * m_tree.scale;
+            u = nu_;
+            v = nv_;
+            if (done) break;
+        }
+        VECSURF_COUNT(evals);
+        at.last = S.eval(u, v);
+        at.last_u = u;
+        at.last_v = v;
+        at.evaluated = std::isfinite(at.last.p.x + at.last.p.y + at.last.p.z + at.last.fu.x + at.last.fu.y +
+                                     at.last.fu.z + at.last.fv.x + at.last.fv.y + at.last.fv.z);
+        return dot(at.last.p - pr.ray.o, d) * pr.inv_dd;
     }
 
     /// A ray that starts at the piece (spawned from it, where Newton's last

@@ -116,6 +116,11 @@ public:
     /// The bounds of everything the tree can report.
     const Box &bounds() const { return m_bounds; }
     size_t node_count() const { return m_nodes.size(); }
+    /// The walk's nodes, leaves and root (INT32_MIN: no surface); tools/replay.cpp
+    /// writes them out for tools/wavefront.py
+    const std::vector<WideNode> &wide_nodes() const { return m_nodes; }
+    const std::vector<LeafPiece> &leaves() const { return m_leaves; }
+    int32_t root() const { return m_root; }
     uint64_t memory_bytes() const {
         return m_nodes.size() * sizeof(WideNode) + m_leaves.size() * sizeof(LeafPiece);
     }
