@@ -330,19 +330,28 @@ public:
     /// Native code for every expression surface (compiled_formula.h), or the
     /// interpreter where that is asked for or LLVM cannot give it.
     void compile_formulas(bool compile) {
-        m_formula = compile ? "" : "interpreted (compile_formula = false)";
         size_t compiled = 0, expressions = 0;
+        std::string status, failure;
         for (auto &s : m_figure.surfaces) {
             if (s.is_patch) continue;
             ++expressions;
             std::string why;
-            if (compile && vecsurf::compile_formula(s, &why)) ++compiled;
-            else if (compile) m_formula = "interpreted (" + why + ")";
-            if (compile && !s.program.native && why.find("disagreed") != std::string::npos)
-                Log(Warn, "vectorsurface: %s", why);
+            if (!compile) continue;
+            if (vecsurf::compile_formula(s, &why)) {
+                ++compiled;
+                status = why;
+            } else {
+                failure = why;
+            }
         }
         if (expressions == 0) m_formula = "none (Bezier patches)";
-        else if (compiled == expressions) m_formula = vecsurf::FormulaCompiler::get().status();
+        else if (!compile) m_formula = "interpreted (compile_formula = false)";
+        else if (compiled == expressions) m_formula = status;
+        else {
+            m_formula = "interpreted (" + failure + ")";
+            // With an LLVM at hand a formula left to the interpreter is a bug of ours
+            if (vecsurf::FormulaCompiler::get().available()) Log(Warn, "vectorsurface: %s", failure);
+        }
     }
 
     void read_tree_parameters(const Properties &props) {

@@ -299,6 +299,8 @@ public:
     }
 
     const std::string &status() const { return m_status; }
+    /// An LLVM was found and its JIT made (set once, when first asked for).
+    bool available() const { return m_jit != nullptr; }
 
 private:
     FormulaCompiler() { open(); }
@@ -457,7 +459,7 @@ inline bool compile_formula(Surface &s, std::string *why = nullptr) {
                 const bool agree = !std::isfinite(x[c]) || std::abs(x[c] - y) <= tolerance[g];
                 if (!agree) {
                     if (why) *why = "the compiled formula disagreed with the interpreter at (" + std::to_string(u) +
-                                    ", " + std::to_string(v) + "): interpreted";
+                                    ", " + std::to_string(v) + ")";
                     return false;
                 }
             }
