@@ -272,10 +272,13 @@ public:
         return *c;
     }
 
-    /// Native code for p, or null (then `status()` says why).
-    Program::Native compile(const Program &p) {
+    /// Native code for p, or null (then `why` says why).
+    Program::Native compile(const Program &p, std::string *why) {
         std::lock_guard<std::mutex> guard(m_lock);
-        if (!m_jit) return nullptr;
+        if (!m_jit) {
+            *why = m_status;
+            return nullptr;
+        }
         std::string ir = FormulaWriter(p).write();
         if (auto it = m_cache.find(ir); it != m_cache.end()) return it->second;
         std::string name = "vecsurf_formula_" + std::to_string(m_cache.size());
@@ -286,20 +289,22 @@ public:
         void *module = nullptr;
         char *message = nullptr;
         if (m_parse(ctx, buf, &module, &message)) {  // takes the buffer
-            fail("LLVM rejected the formula's IR: ", message);
+            *why = std::string("LLVM rejected the formula's IR: ") + (message ? message : "");
+            if (message) m_dispose_message(message);
             return nullptr;
         }
         void *tsm = m_tsm(module, m_tsc);
-        if (!ok(m_add(m_jit, m_dylib(m_jit), tsm), "adding the formula's module")) return nullptr;
+        if (!ok(m_add(m_jit, m_dylib(m_jit), tsm), "adding the formula's module", why)) return nullptr;
         uint64_t address = 0;
-        if (!ok(m_lookup(m_jit, &address, name.c_str()), "compiling the formula")) return nullptr;
+        if (!ok(m_lookup(m_jit, &address, name.c_str()), "compiling the formula", why)) return nullptr;
         auto fn = (Program::Native) (uintptr_t) address;
         m_cache.emplace(std::move(ir), fn);
         return fn;
     }
 
+    /// Which LLVM compiles, or why none does (set once, when first asked for).
     const std::string &status() const { return m_status; }
-    /// An LLVM was found and its JIT made (set once, when first asked for).
+    /// An LLVM was found and its JIT made.
     bool available() const { return m_jit != nullptr; }
 
 private:
@@ -311,15 +316,10 @@ private:
         return f != nullptr;
     }
 
-    void fail(const char *what, char *message) {
-        m_status = std::string(what) + (message ? message : "");
-        if (message) m_dispose_message(message);
-    }
-
-    bool ok(void *error, const char *what) {
+    bool ok(void *error, const char *what, std::string *why) {
         if (!error) return true;
         char *message = m_error_message(error);
-        m_status = std::string("LLVM failed ") + what + ": " + (message ? message : "");
+        *why = std::string("LLVM failed ") + what + ": " + (message ? message : "");
         if (message) m_dispose_error_message(message);
         return false;
     }
@@ -382,7 +382,7 @@ private:
             return;
         for (auto f : init) f();
         void *jit = nullptr;
-        if (!ok(m_create_jit(&jit, nullptr), "creating a JIT")) return;
+        if (!ok(m_create_jit(&jit, nullptr), "creating a JIT", &m_status)) return;
         m_tsc = m_create_tsc();
         m_jit = jit;
         m_status = "compiled by LLVM " + m_version;
@@ -418,9 +418,10 @@ inline bool compile_formula(Surface &s, std::string *why = nullptr) {
     s.program.native = nullptr;
     if (s.is_patch) return false;
     FormulaCompiler &c = FormulaCompiler::get();
-    Program::Native fn = c.compile(s.program);
+    std::string failure;
+    Program::Native fn = c.compile(s.program, &failure);
     if (!fn) {
-        if (why) *why = c.status();
+        if (why) *why = failure;
         return false;
     }
     // Compared as Surface::eval places them (through an identity: a NaN in one

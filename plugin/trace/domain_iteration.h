@@ -535,11 +535,16 @@ private:
         return false;
     }
 
+    /// F, F_u and F_v are numbers at e.
+    static bool finite(const SurfacePoint &e) {
+        return std::isfinite(e.p.x + e.p.y + e.p.z + e.fu.x + e.fu.y + e.fu.z + e.fv.x + e.fv.y + e.fv.z);
+    }
+
     /// The ray runs within 20 degrees of the plane of the piece's mean
     /// normal (whose own normals stay within max_normal_angle of it).
     static bool grazing(const PreparedRay &pr, const Piece &pc) {
-        const double nd = dot(pr.ray.d, pc.n0);
         const Vec3 n0(pc.n0);
+        const double nd = dot(pr.ray.d, n0);
         return dot(n0, n0) > 0.5 && nd * nd < 0.117 * pr.len_d * pr.len_d;
     }
 
@@ -579,8 +584,7 @@ private:
         at.last = S.eval(u, v);
         at.last_u = u;
         at.last_v = v;
-        at.evaluated = std::isfinite(at.last.p.x + at.last.p.y + at.last.p.z + at.last.fu.x + at.last.fu.y +
-                                     at.last.fu.z + at.last.fv.x + at.last.fv.y + at.last.fv.z);
+        at.evaluated = finite(at.last);
         return dot(at.last.p - pr.ray.o, d) * pr.inv_dd;
     }
 
@@ -1056,8 +1060,7 @@ private:
         o.last = last;
         o.last_u = last_u;
         o.last_v = last_v;
-        o.evaluated = std::isfinite(last.p.x + last.p.y + last.p.z + last.fu.x + last.fu.y + last.fu.z +
-                                    last.fv.x + last.fv.y + last.fv.z);
+        o.evaluated = finite(last);
         // Not converged: accept the last evaluated point only if it lies on the
         // ray to float precision (a root found while the step stayed large)
         if (elsewhere || diverged) return o;
