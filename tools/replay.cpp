@@ -181,6 +181,7 @@ std::vector<Ray> grazing_rays(const std::vector<Surface> &S, const Tree &T, int 
         double ph = 2 * M_PI * U(rng);
         Vec3 d = unit(unit(e.fu) * std::cos(ph) + unit(e.fv) * std::sin(ph));
         double off = std::pow(10.0, -8 + 5 * U(rng)) * T.scale * (U(rng) < 0.5 ? -1 : 1);
+        if (getenv("VECSURF_OFF")) off = atof(getenv("VECSURF_OFF")) * T.scale;
         Vec3 p = e.p + nrm * off;
         rays.push_back({ 0, false, { p - d * (2 * T.scale), d, 1e30 } });
         rays.push_back({ 1, true, { p - d * (2 * T.scale), d, 4 * T.scale } });
@@ -410,7 +411,8 @@ int main(int argc, char **argv) {
                c.pieces / N, c.newton / N, (c.evals + c.boxes) / N, c.boxes / N, c.searches / N,
                (c.plane_settled + c.plane_nearest) / N, c.grazing / N, c.departed / N, c.excluded / N,
                (c.whole_unique + c.whole_at_most_one) / N, c.whole_unknown / N);
-        printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f\n", c.graze_miss / N, c.graze_far / N, c.graze_other / N);
+        printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f; evaluations finding where a ray passes closest %.3f\n",
+               c.graze_miss / N, c.graze_far / N, c.graze_other / N, c.closest_evals / N);
 #endif
         return med;
     };
@@ -432,6 +434,28 @@ int main(int argc, char **argv) {
         printf("grazing rays (tangent at a random point, passing 1e-8 to 1e-3 of the size off it, either side):\n");
         const char *names[] = { "  nearest hit", "  any hit (shadow)", "  from it, nearest", "  from it, any hit" };
         for (int k = 0; k < 4; ++k) measure(names[k], [&] { return replay_grazing(tr, grazing, k); });
+        if (which == "sphere") {
+            /* Against the unit sphere's quadratic: hit or miss, and t. A root
+               nearer than 1e-3 to a spawned ray's origin is left out (the
+               origin zone decides it) */
+            size_t wrong = 0, far = 0;
+            double worst = 0;
+            for (const Ray &q : grazing) {
+                const Vec3 &o = q.ray.o, &d = q.ray.d;
+                const double b = dot(o, d), c = dot(o, o) - 1, disc = b * b - c;
+                const bool spawned = q.kind >= 2;
+                double t = -1;
+                if (disc >= 0)
+                    for (double r : { -b - std::sqrt(disc), -b + std::sqrt(disc) })
+                        if (r >= (spawned ? 1e-3 : 0.0) && r <= q.ray.maxt) { t = r; break; }
+                if (spawned && disc >= 0 && std::abs(-b - std::sqrt(disc)) < 1e-3) continue;
+                const Hit h = tr.intersect(q.ray, q.any_hit);
+                if (h.valid() != (t >= 0)) { ++wrong; if (getenv("VECSURF_SHOW")) printf("    kind %d off %.3g hit %d t %.6g closed %.6g\n", q.kind, std::sqrt(std::max(0.0, c - b * b + 1)) - 1, (int) h.valid(), h.t, t); }
+                else if (t >= 0 && !q.any_hit) worst = std::max(worst, std::abs(h.t - t));
+                ++far;
+            }
+            printf("  against the closed form: %zu of %zu disagree on hit or miss, t within %.2g\n", wrong, far, worst);
+        }
     }
     if (which == "teapot" && !dump_path) return 0;
     // The seeds of one replay of every kind, then the closed-form Newton from them

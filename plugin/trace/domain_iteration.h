@@ -39,7 +39,8 @@ struct Counters {
              plane_settled = 0, plane_nearest = 0, departed = 0,  ///< certificates
              trimmed_away = 0,  ///< a root outside its face's trim
              grazing = 0,       ///< settled at the point a grazing ray passes closest
-             graze_miss = 0, graze_far = 0, graze_other = 0;  ///< tried there: Newton found no root, the farther, another
+             graze_miss = 0, graze_far = 0, graze_other = 0,  ///< tried there: Newton found no root, the farther, another
+             closest_evals = 0;  ///< evaluations of closest_point
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -282,16 +283,45 @@ private:
         box_t.lo -= pr.separation;
         box_t.hi += pr.separation;
         Model model(pr, pc);
+        Outcome at;  // F where the model puts the origin of a ray spawned from the piece
         if (pa <= pr.origin_zone && pc.one_sided) {
             /* A ray that starts at the piece (spawned from it): the tangent
                plane where the model puts the origin, one evaluation, shows
                whether the piece falls away from the ray there (convex) */
-            Outcome at;
             std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0);
             VECSURF_COUNT(evals);
             at.last = m_s[pc.surface].eval(at.last_u, at.last_v);
             at.evaluated = true;
             if (nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
+        }
+        /* A ray grazing a convex piece (a silhouette ray of the projective
+           integrators), first where it passes closest, on the model and then
+           on F: a ray running above the tangent plane there misses the piece
+           (it keeps below), without Newton, which would wander on it */
+        const bool grazed = pc.one_sided && pc.twice_differentiable && grazing(pr, pc);
+        Outcome near;
+        bool first = grazed;  // worth it before Newton
+        if (grazed && at.evaluated) {
+            near = at;  // a ray spawned tangent to the piece passes closest at its origin
+            /* (a shadow ray spawned from the piece, not tangent to it where it
+               starts, is left for later: below) */
+            const Vec3 n = cross(at.last.fu, at.last.fv);
+            const double nd = dot(n, ray.d);
+            first = !defer || nd * nd <= 2.5e-3 * dot(n, n) * pr.len_d * pr.len_d;
+        } else if (grazed) {
+            near.last_u = pc.cu();
+            near.last_v = pc.cv();
+            closest_on<false>(pr, pc, near.last_u, near.last_v, 2, near.last, false,
+                              [&](double u, double v) { return model.at(pc, u, v); });
+            first = !model.under(pr, pc, near.last);  // (a ray crossing it deep: Newton finds its root)
+        }
+        double t_mid = first ? closest_point(pr, pc, near) : 0.0;
+        if (first) {
+            Hit none;
+            if (nearest_by_tangent_plane(pr, pc, near, none, box_t)) {
+                VECSURF_COUNT(grazing);
+                return h.answer();
+            }
         }
         if (defer && pa <= pr.origin_zone) {
             /* A shadow ray spawned from the piece and not shown to leave it:
@@ -318,34 +348,20 @@ private:
                 return h.answer();
             }
         }
-
-        /* A ray grazing a convex piece (a silhouette ray of the projective
-           integrators): Newton's last point proves nothing there, the tangent
-           plane where the ray passes closest does. A miss: the piece keeps
-           below that plane, which the ray runs above. Two roots close
-           together, Newton having found the farther: the nearer one, from
-           the mirror image of Newton's root through the closest point, where
-           the ray enters and its tangent plane proves it the nearest */
-        if (pc.one_sided && pc.twice_differentiable && grazing(pr, pc)) {
-            Outcome at;
-            const bool from_last = st.evaluated && in_rect(pc, st.last_u, st.last_v);
-            const double t_mid = closest_point(pr, pc, from_last ? st.last_u : pc.cu(), from_last ? st.last_v : pc.cv(), at);
+        /* Two roots close together on a grazed piece, Newton having found the
+           farther: the nearer one, from the mirror image of Newton's root
+           through the closest point, where the ray enters and its tangent
+           plane proves it the nearest */
 #if defined(VECSURF_COUNTERS)
-            ++(!st.hit ? counters.graze_miss : st.t > t_mid ? counters.graze_far : counters.graze_other);
+        if (grazed) ++(!st.hit ? counters.graze_miss : st.t > t_mid ? counters.graze_far : counters.graze_other);
 #endif
-            if (!st.hit) {
-                Hit none = h;  // a root Newton found elsewhere stays one
-                if (nearest_by_tangent_plane(pr, pc, at, none, box_t)) {
-                    VECSURF_COUNT(grazing);
-                    return h.answer();
-                }
-            } else if (st.t > t_mid && in_rect(pc, at.last_u, at.last_v)) {
-                Hit nearer;
-                Outcome st2 = newton(pr, pc, { 2 * at.last_u - st.u, 2 * at.last_v - st.v }, box, nearer, 2.0);
-                if (st2.hit && st2.t < st.t && nearest_by_tangent_plane(pr, pc, st2, nearer, box_t)) {
-                    VECSURF_COUNT(grazing);
-                    return nearer;
-                }
+        if (grazed && st.hit && !first) t_mid = closest_point(pr, pc, near);  // (not found before)
+        if (grazed && st.hit && st.t > t_mid && near.evaluated && in_rect(pc, near.last_u, near.last_v)) {
+            Hit nearer;
+            Outcome st2 = newton(pr, pc, { 2 * near.last_u - st.u, 2 * near.last_v - st.v }, box, nearer, 2.0);
+            if (st2.hit && st2.t < st.t && nearest_by_tangent_plane(pr, pc, st2, nearer, box_t)) {
+                VECSURF_COUNT(grazing);
+                return nearer;
             }
         }
 
@@ -429,6 +445,24 @@ private:
                 auv[k] = dot(*e[k], pc.fuv);
                 avv[k] = dot(*e[k], pc.fvv);
             }
+        }
+
+        /// The ray passes under the model's point e (on the side it bends to)
+        /// by more than the piece's thickness.
+        static bool under(const PreparedRay &r, const Piece &pc, const SurfacePoint &e) {
+            const Vec3 n0(pc.n0);
+            const double bend = dot(n0, Vec3(pc.fuu)) + dot(n0, Vec3(pc.fvv));
+            const Vec3 w = e.p - r.ray.o;
+            const double depth = dot(w - r.ray.d * (dot(w, r.ray.d) * r.inv_dd), n0);  // of the ray below e along n0
+            return (bend < 0.0 ? depth : -depth) > 0.1 * (double) (pc.h1 - pc.h0);
+        }
+
+        /// F, F_u, F_v of the model (the piece's Taylor polynomial) at (u, v).
+        static SurfacePoint at(const Piece &pc, double u, double v) {
+            const double du = u - pc.cu(), dv = v - pc.cv();
+            const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
+            return { pc.pc + pc.fu * du + pc.fv * dv + (fuu * (du * du) + fuv * (2.0 * du * dv) + fvv * (dv * dv)) * 0.5,
+                     pc.fu + fuu * du + fuv * dv, pc.fv + fuv * du + fvv * dv };
         }
 
         /// Map the ray point at t to (u, v) through the linearization, then
@@ -517,6 +551,17 @@ private:
             t_lo = box_t.lo;
             t_hi = box_t.hi;
             possible = RectCertificate::plane_bound(n, ray.o, ray.d, st.last, span, slack, &pc.uu_lo, t_lo, t_hi);
+            /* Stopped on the rectangle's border (the ray passes closest
+               beyond it): the plane through the ray's direction and the
+               border's tangent, which the piece, falling away from the
+               border into the rectangle, keeps to one side of */
+            const bool u_border = st.last_u == pc.u0 || st.last_u == pc.u1,
+                       v_border = st.last_v == pc.v0 || st.last_v == pc.v1;
+            for (int k = 0; k < 2 && possible && t_hi >= pr.origin_zone; ++k) {
+                if (!(k == 0 ? u_border : v_border)) continue;
+                possible = RectCertificate::plane_bound(cross(ray.d, k == 0 ? st.last.fv : st.last.fu), ray.o, ray.d,
+                                                        st.last, span, slack, &pc.uu_lo, t_lo, t_hi);
+            }
         }
         if (!possible || t_hi < pr.origin_zone || t_lo > std::min(ray.maxt, h.t)) {
             VECSURF_COUNT(plane_settled);
@@ -552,40 +597,76 @@ private:
      * Where the ray passes closest to the piece: the point of the rectangle
      * whose tangent plane holds the ray's direction and whose normal meets
      * the ray, H = (N . d, (F - o) . (N x d)) = 0 with N = F_u x F_v, by
-     * Newton with the piece's F'' at its centre in the Jacobian (converging
-     * fast on a piece small against the change of its curvature), kept in
-     * the rectangle. Writes F there to `at` (no root: `at.root` false) and
-     * returns the ray's t at its foot. Any point serves the proofs that
+     * Newton (closest_on) kept in the rectangle, from (at.last_u,
+     * at.last_v) (where at.last holds F if at.evaluated). Writes F there to
+     * `at` (no root: `at.root` false) and returns the ray's t at its foot. Any point serves the proofs that
      * follow (they bound F over the whole rectangle from it); this one makes
      * them hold for rays down to rounding off the surface.
      */
-    double closest_point(const PreparedRay &pr, const Piece &pc, double u, double v, Outcome &at) const {
+    double closest_point(const PreparedRay &pr, const Piece &pc, Outcome &at) const {
         const Surface &S = m_s[pc.surface];
-        const Vec3 &d = pr.ray.d;
-        const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
-        SurfacePoint e;
-        for (int it = 0; it < 8; ++it) {
+        auto eval = [&](double u, double v) {
             VECSURF_COUNT(evals);
-            e = S.eval(u, v);
+            VECSURF_COUNT(closest_evals);
+            return S.eval(u, v);
+        };
+        if (!closest_on<true>(pr, pc, at.last_u, at.last_v, 8, at.last, at.evaluated, eval)) at.last = eval(at.last_u, at.last_v);
+        at.evaluated = finite(at.last);
+        return dot(at.last.p - pr.ray.o, pr.ray.d) * pr.inv_dd;
+    }
+
+    /// The iteration of closest_point, up to `steps` evaluations of `eval`
+    /// (F or the piece's model), from (u, v) (where `e` holds F if
+    /// `evaluated`). True: converged, (u, v) where `e` holds F; false: (u,
+    /// v) the last step's end, not evaluated. F'' in the Jacobian starts as
+    /// the piece's and follows each step's change of F_u, F_v (the symmetric
+    /// secant update of Powell, coordinate by coordinate): away from the
+    /// centre it converges all the same.
+    template <bool Secant, typename Eval>
+    bool closest_on(const PreparedRay &pr, const Piece &pc, double &u, double &v, int steps, SurfacePoint &e,
+                    bool evaluated, Eval &&eval) const {
+        const Vec3 &d = pr.ray.d;
+        Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
+        const double curvature = (norm(fuu) + norm(fvv)) / (dot(pc.fu, pc.fu) + dot(pc.fv, pc.fv));
+        SurfacePoint prev;
+        double su = 0.0, sv = 0.0;  // the last step
+        for (int it = 0; it < steps; ++it) {
+            if (it > 0 || !evaluated) e = eval(u, v);
+            if (Secant && it > 0) {
+                // F'' s = (F_u, F_v) change along the step s, met by the least change of F''
+                const double ss = su * su + sv * sv;
+                if (ss > 0.0) {
+                    const Vec3 ru = e.fu - prev.fu - fuu * su - fuv * sv, rv = e.fv - prev.fv - fuv * su - fvv * sv;
+                    const Vec3 rs = (ru * su + rv * sv) * (1.0 / (ss * ss));
+                    const double inv = 1.0 / ss;
+                    fuu = fuu + ru * (2.0 * su * inv) - rs * (su * su);
+                    fuv = fuv + (ru * sv + rv * su) * inv - rs * (su * sv);
+                    fvv = fvv + rv * (2.0 * sv * inv) - rs * (sv * sv);
+                }
+            }
+            prev = e;
             const Vec3 n = cross(e.fu, e.fv), nu = cross(fuu, e.fv) + cross(e.fu, fuv),
                        nv = cross(fuv, e.fv) + cross(e.fu, fvv), w = e.p - pr.ray.o, nxd = cross(n, d);
             const double h1 = dot(n, d), h2 = dot(w, nxd);
             const double j11 = dot(nu, d), j12 = dot(nv, d), j21 = dot(e.fu, nxd) + dot(w, cross(nu, d)),
                          j22 = dot(e.fv, nxd) + dot(w, cross(nv, d)), det = j11 * j22 - j12 * j21;
-            if (!(std::abs(det) > 0.0)) break;
+            if (!(std::abs(det) > 0.0)) return true;  // (no step to take)
             const double du = (j12 * h2 - j22 * h1) / det, dv = (j21 * h1 - j11 * h2) / det;
             const double nu_ = clamp(u + du, pc.u0, pc.u1), nv_ = clamp(v + dv, pc.v0, pc.v1);
-            const bool done = std::abs(nu_ - u) * norm(e.fu) + std::abs(nv_ - v) * norm(e.fv) <= 1e-13 * m_tree.scale;
+            // Close enough when the step is small against the ray's distance
+            // from F, or its square times the curvature is (the planes' proofs
+            // meet the tilt a step leaves with the curvature: they lose about
+            // that square)
+            const double step = std::abs(nu_ - u) * norm(e.fu) + std::abs(nv_ - v) * norm(e.fv),
+                         dist = norm(cross(w, d)) / pr.len_d;
+            if (step <= 1e-3 * dist + 1e-13 * m_tree.scale || step * step * curvature <= 0.01 * dist)
+                return true;
+            su = nu_ - u;
+            sv = nv_ - v;
             u = nu_;
             v = nv_;
-            if (done) break;
         }
-        VECSURF_COUNT(evals);
-        at.last = S.eval(u, v);
-        at.last_u = u;
-        at.last_v = v;
-        at.evaluated = finite(at.last);
-        return dot(at.last.p - pr.ray.o, d) * pr.inv_dd;
+        return false;
     }
 
     /// A ray that starts at the piece (spawned from it, where Newton's last

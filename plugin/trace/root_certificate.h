@@ -149,12 +149,30 @@ struct RectCertificate {
         const double cu = dot(n, e.fu), cv = dot(n, e.fv);
         const double lin_hi = std::max(-cu * x.u_lo, cu * x.u_hi) + std::max(-cv * x.v_lo, cv * x.v_hi),
                      lin_lo = std::min(-cu * x.u_lo, cu * x.u_hi) + std::min(-cv * x.v_lo, cv * x.v_hi);
+        /* Where the form is definite the linear term is met by it: over the
+           whole plane, c_u du + c_v dv + (a du^2 + 2 b du dv + c dv^2) / 2
+           keeps within c_u^2 / 2A + c_v^2 / 2C of 0 for a, b, c in q, with
+           |2 b du dv| <= |b| (k du^2 + dv^2 / k), A = |a| - |b| k, C = |c| -
+           |b| / k at k = sqrt(|a| / |c|): a point of X off the place where
+           the plane is tangent (a grazing ray's) loses only the square of
+           the tilt */
+        double lin_sq_hi = lin_hi, lin_sq_lo = lin_lo;
+        if (below || above) {
+            const double a = below ? -q[0].hi : q[0].lo, c = below ? -q[2].hi : q[2].lo, b = q[1].mag();
+            const double root = std::sqrt(a * c) * (1 - Round), k = std::sqrt(a / c);
+            if (root > b && c > 0.0) {
+                const double A = k * (root - b), C = (root - b) / k;
+                const double m = (cu * cu / A + cv * cv / C) * (0.5 + Round);
+                if (below) lin_sq_hi = std::min(lin_hi, m);
+                else lin_sq_lo = std::max(lin_lo, -m);
+            }
+        }
         const Vec3 w = e.p - o;
         const double g = dot(n, w);
         // (L1 norms: bounds of the Euclidean ones without a square root)
         const double err = slack * s + Round * (std::abs(g) + s * (l1(w) + l1(e.fu) * du + l1(e.fv) * dv) +
                                                 std::abs(q_lo) + std::abs(q_hi));
-        double hi = g + lin_hi + q_hi + err, lo = g + lin_lo + q_lo - err;
+        double hi = g + lin_sq_hi + q_hi + err, lo = g + lin_sq_lo + q_lo - err;
         hi += std::abs(hi) * Round;
         lo -= std::abs(lo) * Round;
         if (!(nd > 0.0)) return lo <= 0.0 && hi >= 0.0;
