@@ -50,6 +50,25 @@ shift || true
 case "$cmd" in
   setup) ;;
   render) exec "$py" -m vecsurf render -o torus.exr "$@" ;;
-  test)   exec "$py" -m pytest tests "$@" ;;
+  test)
+    # One pytest process per test file. In one process for the whole suite a
+    # Dr.Jit kernel's LLVM compile was seen to run without end, at a different
+    # test each time (docs/robustness.md, "The test suite's processes"); each
+    # file alone passes. A path among the arguments runs pytest once, as asked.
+    for a in "$@"; do
+      case "$a" in tests*|*.py|*::*) exec "$py" -m pytest "$@" ;; esac
+    done
+    failed=()
+    for f in tests/test_*.py; do
+      rc=0
+      "$py" -m pytest "$f" "$@" || rc=$?
+      # (5: nothing collected, as with a -k that selects nothing in this file)
+      if [ "$rc" -ne 0 ] && [ "$rc" -ne 5 ]; then failed+=("$f (exit $rc)"); fi
+    done
+    if [ "${#failed[@]}" -gt 0 ]; then
+      printf 'vecsurf: failed: %s\n' "${failed[@]}" >&2
+      exit 1
+    fi
+    echo "vecsurf: every test file passed" ;;
   *) echo "usage: bash tools/run.sh {setup|render|test} [ARGS...]" >&2; exit 2 ;;
 esac
