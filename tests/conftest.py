@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import subprocess
 import sys
@@ -30,6 +31,65 @@ TORUS_XML = """<scene version="3.0.0">
         <float name="R" value="1"/> <float name="r" value="0.35"/>
     </shape>
 </scene>"""
+
+
+def kernel_size() -> int:
+    """Operations in the largest kernel of an 8 x 8 `path` render of a built-in
+    sphere under a constant sky (llvm_ad_rgb).
+
+    Dr.Jit traces every live instance of a class into each of the class's
+    virtual calls, in every kernel of the process, whichever scene the
+    instance belongs to: a vector emitter that stays alive makes this probe's
+    kernel 7 400 operations larger (1 143 without it). A gradient render has
+    many emitter calls, and LLVM then compiles its kernels for minutes
+    (docs/robustness.md)."""
+    import drjit as dr
+    previous = mi.variant()
+    mi.set_variant("llvm_ad_rgb")
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "path"}, "sky": {"type": "constant"},
+        "ball": {"type": "sphere"},
+        "sensor": {"type": "perspective",
+                   "to_world": mi.ScalarTransform4f().look_at([0, -4, 0], [0, 0, 0], [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8},
+                   "sampler": {"type": "independent", "sample_count": 1}}})
+    history = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        mi.render(scene, seed=0)
+        dr.eval()
+        kernels = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, history)
+        del scene
+        if previous:
+            mi.set_variant(previous)
+    return max(k.get("operation_count", 0) for k in kernels)
+
+
+_KERNEL_SIZE = []  # the probe's size before the next file (before the first: the baseline)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def nothing_outlives_its_module(request):
+    """A test file leaves no Mitsuba object alive (a module-level cache of
+    scenes, a reference cycle): it would be traced into every kernel of the
+    files that run after it in the same process."""
+    if not _KERNEL_SIZE:
+        gc.collect()
+        _KERNEL_SIZE.append(kernel_size())
+    failed = request.session.testsfailed
+    yield
+    gc.collect()
+    before, after = _KERNEL_SIZE[0], kernel_size()
+    _KERNEL_SIZE[0] = after  # each file answers for its own growth only
+    # (a failed test's traceback holds its objects; the failure says enough)
+    if after > before and request.session.testsfailed == failed:
+        pytest.fail(f"{request.module.__name__} left Mitsuba objects alive: a probe render's kernel "
+                    f"grew from {before} to {after} operations (Dr.Jit traces every live "
+                    "shape and emitter into every kernel); release scenes at the end of the "
+                    "test or in a fixture's teardown", pytrace=False)
 
 
 @pytest.fixture

@@ -113,15 +113,19 @@ def test_textured_radiance_samples_through_eval_parameterization(variant_llvm):
 RES, SPP = 64, 64
 
 
-SCENES = {}
+@pytest.fixture(scope="module")
+def lit_scene():
+    """One scene per variant and shape type, the integrators passed to mi.render;
+    released with the module (a live emitter is traced into every later kernel)."""
+    scenes = {}
 
-
-def lit_scene(shape_type):
-    """One scene per variant and shape type; the integrators are passed to mi.render."""
-    key = (mi.variant(), shape_type)
-    if key not in SCENES:
-        SCENES[key] = make_lit_scene(shape_type)
-    return SCENES[key]
+    def get(shape_type):
+        key = (mi.variant(), shape_type)
+        if key not in scenes:
+            scenes[key] = make_lit_scene(shape_type)
+        return scenes[key]
+    yield get
+    scenes.clear()
 
 
 def make_lit_scene(shape_type):
@@ -159,7 +163,7 @@ INTEGRATORS = [{"type": "path", "max_depth": 3}, {"type": "direct"},
 
 @pytest.mark.parametrize("variant", ["llvm_ad_rgb", "scalar_rgb"])
 @pytest.mark.parametrize("integrator", INTEGRATORS, ids=[i["type"] for i in INTEGRATORS])
-def test_lit_by_vectorsurface_matches_vectormesh(integrator, variant):
+def test_lit_by_vectorsurface_matches_vectormesh(integrator, variant, lit_scene):
     """The mesh (chord error 2e-4, a fortieth of a pixel here) differs from the
     surface by far less than the noise; the particle tracer samples different
     points of the two emitters, so its renders are independent. Compared on

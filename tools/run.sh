@@ -51,10 +51,10 @@ case "$cmd" in
   setup) ;;
   render) exec "$py" -m vecsurf render -o torus.exr "$@" ;;
   test)
-    # One pytest process per test file. In one process for the whole suite a
-    # Dr.Jit kernel's LLVM compile was seen to run without end, at a different
-    # test each time (docs/robustness.md, "The test suite's processes"); each
-    # file alone passes. A path among the arguments runs pytest once, as asked.
+    # One pytest process per test file, so that nothing a file leaves alive
+    # reaches the next: Dr.Jit traces every live shape and emitter into every
+    # later kernel (docs/robustness.md, "The test suite's processes"). A path
+    # among the arguments runs pytest once, as asked.
     for a in "$@"; do
       case "$a" in tests*|*.py|*::*) exec "$py" -m pytest "$@" ;; esac
     done

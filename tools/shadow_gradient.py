@@ -83,19 +83,20 @@ def integrator(name, guiding, seed_spp, only_indirect=False):
 
 
 def attached(kind, res, name, guiding, seed_spp):
-    """The scene with the occluder's offset attached, and the integrator."""
+    """The scene with the occluder's offset attached, the integrator, the offset
+    and the scene's parameters (returned, not kept: a scene kept alive is
+    traced into every later kernel of the process)."""
     sc = scene(kind, res)
     set_x = mover(kind, sc)
     it = integrator(name, guiding, seed_spp, ONLY_INDIRECT)
     theta = mi.Float(0.0)
     dr.enable_grad(theta)
     set_x(theta)
-    attached.params = set_x.params
-    return sc, it, theta
+    return sc, it, theta, set_x.params
 
 
 def backward(kind, res, spp, name, guiding, seed, seed_spp):
-    sc, it, theta = attached(kind, res, name, guiding, seed_spp)
+    sc, it, theta, _ = attached(kind, res, name, guiding, seed_spp)
     grad_in = 0.001
     adj = dr.full(mi.TensorXf, grad_in, (res, res, 3))
     it.render_backward(sc, grad_in=adj, seed=seed, spp=spp, params=theta)
@@ -103,11 +104,11 @@ def backward(kind, res, spp, name, guiding, seed, seed_spp):
 
 
 def forward(kind, res, spp, name, guiding, seed, seed_spp):
-    sc, it, theta = attached(kind, res, name, guiding, seed_spp)
+    sc, it, theta, params = attached(kind, res, name, guiding, seed_spp)
     # through mi.render's custom op (render_forward after dr.forward(theta,
     # ClearEdges), as the suite calls it, fails here on an edge outside its
     # dr.isolate_grad() scope, the built-in sphere alike)
-    img = mi.render(sc, params=attached.params, integrator=it, seed=seed, spp=spp)
+    img = mi.render(sc, params=params, integrator=it, seed=seed, spp=spp)
     dr.forward(theta)
     return np.array(dr.grad(img), dtype=np.float64)
 
