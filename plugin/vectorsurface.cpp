@@ -962,11 +962,13 @@ public:
             << "  max_depth_leaves = " << s.max_depth_leaves << "," << std::endl
             << "  domains = " << tree().domains.size() << "," << std::endl
             << "  pieces = " << s.pieces << "," << std::endl
+            << "  convex_caps = " << s.caps << " (holding " << s.capped_pieces << " pieces)," << std::endl
             << "  builds = " << m_builds << "," << std::endl
             << "  build_time = " << s.build_seconds << " s (step " << s.stage_seconds[0]
             << ", sampling " << s.stage_seconds[1] << ", extrema " << s.stage_seconds[2]
             << ", octree " << s.stage_seconds[3] << ", pieces " << s.stage_seconds[4]
-            << ", neighbours " << s.stage_seconds[5] << ")," << std::endl
+            << ", neighbours " << s.stage_seconds[5] << ", convex caps " << s.stage_seconds[6] << "),"
+            << std::endl
             << "  tree_memory = " << s.memory_bytes + m_shared->traversal->memory_bytes()
             << " bytes (walk " << m_shared->traversal->memory_bytes() << ")," << std::endl
             << "  tree_shared_by = " << m_shared.use_count() << "," << std::endl

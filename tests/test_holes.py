@@ -7,6 +7,12 @@ Required on every surface: no hole (a firm truth hit, |cos| >= 0.05, that
 the shape misses or hits farther than 1e-4 of the diagonal) and no hit off
 the surface. CI runs every catalog surface with fewer rays than the full hunt
 (`python -m vecsurf holes`: 30 000 rays each against 1000 x 1000 meshes).
+
+The same with rays spawned from the shape's own hits (`spawned`: bounces and
+shadow rays as Mitsuba spawns them, to either side, a third within 15 degrees
+of the tangent plane), which the convex caps' proof (convex_caps.h) settles a
+whole cap at a time: no crossing beyond 1e-3 of the diagonal missed or passed,
+no acne (a hit nearer than 1e-6 of it).
 """
 
 import numpy as np
@@ -25,11 +31,20 @@ def test_catalog_surface_has_no_holes(variant_llvm, name):
     assert r.off_surface == 0, f"{name}: {r.off_surface} hits off the surface"
 
 
-def test_teapot_patches_have_no_holes(variant_llvm):
+@pytest.mark.parametrize("name", sorted(CATALOG))
+def test_catalog_surface_spawned_rays_have_no_holes(variant_llvm, name):
+    r = hunt(name, CATALOG[name], rays=6000, mesh_res=700, seed=3, spawned=True)
+    assert r.firm > 200, f"{name}: too few firm rays ({r.firm}) to judge"
+    assert r.holes == 0, f"{name}: {r.row()}, e.g. {r.worst[:2]}"
+    assert r.off_surface == 0, f"{name}: {r.off_surface} hits off the surface"
+
+
+@pytest.mark.parametrize("spawned", [False, True], ids=["from-afar", "spawned"])
+def test_teapot_patches_have_no_holes(variant_llvm, spawned):
     """Newell's teapot: collapsed rows (the lid's and the bottom's centres),
     the spout and handle meeting the body; truth from numpy's Bernstein basis."""
-    r = hunt_patches("teapot", PATCH_CATALOG["teapot"](), rays=6000, mesh_res=120, seed=1)
-    assert r.firm > 2000
+    r = hunt_patches("teapot", PATCH_CATALOG["teapot"](), rays=6000, mesh_res=120, seed=1, spawned=spawned)
+    assert r.firm > (2000 if not spawned else 500), r.row()
     assert r.holes == 0 and r.off_surface == 0, (r.row(), r.worst[:2])
 
 
@@ -43,17 +58,18 @@ def test_catalog_trees_stay_small(variant_llvm):
         assert mb <= 4.0, f"{name}: tree of {mb:.2f} MB"
 
 
-def test_random_smooth_surfaces_have_no_holes(variant_llvm):
+@pytest.mark.parametrize("spawned", [False, True], ids=["from-afar", "spawned"])
+def test_random_smooth_surfaces_have_no_holes(variant_llvm, spawned):
     """Random smooth surfaces (sums of sines, exponentials and monomials in
     u, v): 0 holes on each; the full run (`python -m vecsurf holes --random
     300`) holds 300 of them."""
-    rng = np.random.default_rng(2026)
+    rng = np.random.default_rng(2026 + spawned)
     done = 0
     while done < 12:
         shape = random_smooth_surface(rng)
         if degenerate(shape):
             continue
-        r = hunt(f"random {done}", shape, rays=2000, mesh_res=500, seed=done)
+        r = hunt(f"random {done}", shape, rays=2000, mesh_res=500, seed=done, spawned=spawned)
         assert r.holes == 0 and r.off_surface == 0, (shape, r.row(), r.worst[:2])
         done += 1
 

@@ -411,8 +411,10 @@ int main(int argc, char **argv) {
                c.pieces / N, c.newton / N, (c.evals + c.boxes) / N, c.boxes / N, c.searches / N,
                (c.plane_settled + c.plane_nearest) / N, c.grazing / N, c.departed / N, c.excluded / N,
                (c.whole_unique + c.whole_at_most_one) / N, c.whole_unknown / N);
-        printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f; evaluations finding where a ray passes closest %.3f\n",
-               c.graze_miss / N, c.graze_far / N, c.graze_other / N, c.closest_evals / N);
+        printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f; evaluations finding where a ray passes closest %.3f; "
+               "convex caps passed %.3f, pieces they spared %.3f\n",
+               c.graze_miss / N, c.graze_far / N, c.graze_other / N, c.closest_evals / N, c.cap_passed / N,
+               c.cap_skipped / N);
 #endif
         return med;
     };

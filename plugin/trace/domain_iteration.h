@@ -40,7 +40,8 @@ struct Counters {
              trimmed_away = 0,  ///< a root outside its face's trim
              grazing = 0,       ///< settled at the point a grazing ray passes closest
              graze_miss = 0, graze_far = 0, graze_other = 0,  ///< tried there: Newton found no root, the farther, another
-             closest_evals = 0;  ///< evaluations of closest_point
+             closest_evals = 0,  ///< evaluations of closest_point
+             cap_passed = 0, cap_skipped = 0;  ///< convex caps a ray passed; pieces not visited for it
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -182,6 +183,17 @@ public:
 
     DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) { }
 
+    /// The convex caps (convex_caps.h) a ray is known to pass: the last two.
+    struct PassedCaps {
+        uint32_t cap[2] = { NoCap, NoCap };
+        int next = 0;
+        bool has(uint32_t c) const { return c != NoCap && (cap[0] == c || cap[1] == c); }
+        void add(uint32_t c) {
+            cap[next] = c;
+            next ^= 1;
+        }
+    };
+
     /// A ray with what every piece it meets reads: 1 / d and the two planes
     /// through it (built once per ray, when it first reaches a piece).
     struct PreparedRay {
@@ -192,6 +204,7 @@ public:
         double inv_dd;      ///< 1 / |d|^2
         double separation;  ///< two roots closer than this along the ray are one
         double origin_zone; ///< a root nearer than this along the ray is the origin's own surface
+        mutable PassedCaps caps;
     };
 
     PreparedRay prepare(const RayD &r) const {
@@ -284,15 +297,37 @@ private:
         box_t.hi += pr.separation;
         Model model(pr, pc);
         Outcome at;  // F where the model puts the origin of a ray spawned from the piece
-        if (pa <= pr.origin_zone && pc.one_sided) {
+        if (pa <= pr.origin_zone && (pc.one_sided || pc.cap != NoCap)) {
             /* A ray that starts at the piece (spawned from it): the tangent
                plane where the model puts the origin, one evaluation, shows
-               whether the piece falls away from the ray there (convex) */
-            std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0);
-            VECSURF_COUNT(evals);
-            at.last = m_s[pc.surface].eval(at.last_u, at.last_v);
-            at.evaluated = true;
-            if (nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
+               whether the piece falls away from the ray there (convex), or
+               its whole convex cap does: the origin may lie on a neighbour
+               of the piece in the cap, so the model's point is kept to the
+               cap's rectangle first */
+            const Surface &S = m_s[pc.surface];
+            if (pc.cap != NoCap) {
+                const ConvexCap &cap = m_tree.caps[pc.cap];
+                std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0, false);
+                at.last_u = clamp(at.last_u, cap.u0, cap.u1);
+                at.last_v = clamp(at.last_v, cap.v0, cap.v1);
+                VECSURF_COUNT(evals);
+                at.last = S.eval(at.last_u, at.last_v);
+                at.evaluated = true;
+                if (passes_cap(pr, pc, at)) return h.answer();
+                if (!pc.one_sided) at = Outcome();
+                else if (!in_rect(pc, at.last_u, at.last_v)) {
+                    at.last_u = clamp(at.last_u, pc.u0, pc.u1);
+                    at.last_v = clamp(at.last_v, pc.v0, pc.v1);
+                    VECSURF_COUNT(evals);
+                    at.last = S.eval(at.last_u, at.last_v);
+                }
+            } else {
+                std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0);
+                VECSURF_COUNT(evals);
+                at.last = S.eval(at.last_u, at.last_v);
+                at.evaluated = true;
+            }
+            if (at.evaluated && nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
         }
         /* A ray grazing a convex piece (a silhouette ray of the projective
            integrators), first where it passes closest, on the model and then
@@ -466,8 +501,9 @@ private:
         }
 
         /// Map the ray point at t to (u, v) through the linearization, then
-        /// take three Newton steps on the model.
-        std::pair<double, double> seed(const RayD &r, const Piece &pc, double t) const {
+        /// take three Newton steps on the model; kept to the rectangle, or
+        /// with `to_rect` false to within its size of it.
+        std::pair<double, double> seed(const RayD &r, const Piece &pc, double t, bool to_rect = true) const {
             Vec3 q = r.o + r.d * t - pc.pc;
             double x = dot(q, pc.fu), y = dot(q, pc.fv), du = 0.0, dv = 0.0;
             if (std::abs(gram_det) > 0.0) {
@@ -489,6 +525,7 @@ private:
                 du = clamp(du - (jv[1] * g[0] - jv[0] * g[1]) * inv_det, -hu, hu);
                 dv = clamp(dv - (ju[0] * g[1] - ju[1] * g[0]) * inv_det, -hv, hv);
             }
+            if (!to_rect) return { pc.cu() + du, pc.cv() + dv };
             return { clamp(pc.cu() + du, pc.u0, pc.u1), clamp(pc.cv() + dv, pc.v0, pc.v1) };
         }
     };
@@ -532,6 +569,11 @@ private:
      */
     bool nearest_by_tangent_plane(const PreparedRay &pr, const Piece &pc, const Outcome &st, Hit &h,
                                   const Range &box_t) const {
+        if (!st.root && passes_cap(pr, pc, st)) {
+            h = Hit();
+            h.answer();
+            return true;
+        }
         if (!pc.one_sided || !st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
         const Surface &S = m_s[pc.surface];
         const RayD &ray = pr.ray;
@@ -578,6 +620,34 @@ private:
             return true;
         }
         return false;
+    }
+
+    /**
+     * The ray passes the piece's convex cap (convex_caps.h): it keeps to the
+     * free side of the tangent plane at st's last point, a point of the cap's
+     * rectangle H, wherever it is inside the cap's box, so that no point of
+     * F(H) lies on it. The cap is then passed for the rest of the walk.
+     */
+    bool passes_cap(const PreparedRay &pr, const Piece &pc, const Outcome &st) const {
+        if (pc.cap == NoCap || !st.evaluated) return false;
+        const ConvexCap &cap = m_tree.caps[pc.cap];
+        if (!(st.last_u >= cap.u0 && st.last_u <= cap.u1 && st.last_v >= cap.v0 && st.last_v <= cap.v1))
+            return false;
+        const RayD &ray = pr.ray;
+        double t0 = 0.0, t1 = ray.maxt;
+        clip_box(ray, pr.inv_d, Box(cap.box), t0, t1);
+        bool passed = !(t0 <= t1);  // not in the box on [0, maxt]
+        if (!passed) {
+            const Vec3 n = cross(st.last.fu, st.last.fv), w = ray.o - st.last.p;
+            const double h0 = dot(n, w + ray.d * t0), h1 = dot(n, w + ray.d * t1),
+                         margin = (double) cap.excess + 1e-12 * m_tree.scale * norm(n);
+            // bend -1: F(H) keeps below each plane, the ray must run above it
+            passed = (cap.bend <= 0 && h0 > margin && h1 > margin) || (cap.bend >= 0 && h0 < -margin && h1 < -margin);
+        }
+        if (!passed) return false;
+        VECSURF_COUNT(cap_passed);
+        pr.caps.add(pc.cap);
+        return true;
     }
 
     /// F, F_u and F_v are numbers at e.

@@ -37,7 +37,7 @@ struct alignas(32) WideNode {
 
 /// A leaf of the walk: one piece of one domain's L_surf.
 struct LeafPiece {
-    uint32_t domain, piece, surface;
+    uint32_t domain, piece, cap;  ///< cap: the piece's convex cap, or NoCap
 };
 
 class TreeTraversal {
@@ -89,10 +89,16 @@ public:
             if (traversal_only) continue;
             const LeafPiece &lp = m_leaves[(size_t) leaf];
             if ((lp.piece == best_piece && best.single) || settled.has(lp.piece)) continue;
+            if (pr && pr->caps.has(lp.cap)) {
+                VECSURF_COUNT(cap_skipped);
+                continue;  // a convex cap the ray passes
+            }
             if (visit(leaf, any_hit && n_deferred < Deferred)) return best;
         }
         for (int k = 0; k < n_deferred; ++k)
-            if (!settled.has(m_leaves[(size_t) deferred[k]].piece) && visit(deferred[k], false)) break;
+            if (!settled.has(m_leaves[(size_t) deferred[k]].piece) && !pr->caps.has(m_leaves[(size_t) deferred[k]].cap) &&
+                visit(deferred[k], false))
+                break;
         return best;
     }
 
@@ -251,7 +257,7 @@ private:
                     Entry e;
                     e.box = met;
                     e.leaf = (int32_t) m_leaves.size();
-                    m_leaves.push_back({ d, p, m_tree.pieces[p].surface });
+                    m_leaves.push_back({ d, p, m_tree.pieces[p].cap });
                     kids.push_back(std::move(e));
                 }
             }

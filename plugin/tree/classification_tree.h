@@ -89,17 +89,19 @@ struct Node {
 /// (unwrapped, so it may cross a seam), its linearization at the centre,
 /// and conservative bounds used to reject rays before iterating.
 constexpr uint8_t NoPole = 255;
+constexpr uint32_t NoCap = (1u << 21) - 1;
 
 struct Piece {
-    uint32_t surface;           ///< which surface of the figure
-    uint8_t pole;               ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
-    bool twice_differentiable;  ///< the enclosures of F'' below are finite
+    uint32_t surface;                   ///< which surface of the figure
+    uint32_t cap : 21;                  ///< the convex cap (Tree::caps) its rectangle lies in, or NoCap
+    uint32_t twice_differentiable : 1;  ///< the enclosures of F'' below are finite
     /// n0 . F'' is definite over the rectangle (a convex or concave piece):
     /// the iteration's tangent-plane proof is worth trying (a saddle fails it)
-    bool one_sided;
+    uint32_t one_sided : 1;
     /// The rectangle is not wholly inside its face's trim (docs/cad.md): a
     /// root counts only where Surface::in_trim accepts it
-    bool trimmed;
+    uint32_t trimmed : 1;
+    uint32_t pole : 8;                  ///< the collapsed edge its rectangle reaches (Surface::Edge), or NoPole
     double u0, u1, v0, v1;      ///< parameter rectangle of the piece
     Vec3 pc, fu, fv;            ///< F, F_u, F_v at the centre (cu, cv)
     Vec3f fuu, fuv, fvv;        ///< with these, a Taylor model of F for the seeds
@@ -127,6 +129,21 @@ inline Box child_box(const Box &b, int c) {
     return r;
 }
 
+/**
+ * A convex cap (convex_caps.h): a parameter rectangle H of one surface whose
+ * image lies on one side of the tangent plane at each of its points, up to
+ * `excess`: bend N(r) . (F(x) - F(r)) >= -excess for r, x in H, N = F_u x
+ * F_v. A ray that keeps to the other side of one of those planes while it is
+ * inside `box` meets none of H; every piece whose rectangle lies in H is done
+ * with for that ray by one test.
+ */
+struct ConvexCap {
+    float u0, u1, v0, v1;   ///< H (rounded inwards: a part of the rectangle certified)
+    Boxf box;               ///< F over H (an enclosure)
+    float excess;           ///< >= 0, in units of |N| times length
+    int8_t bend;            ///< -1: below its tangent planes (against N), +1: above, 0: flat (both)
+};
+
 enum DomainFlags : uint8_t {
     HoldsSamples = 1,   ///< samples of (10) fell into it
     AddedByNeighbor = 2, ///< holds the surface through face-neighbour inclusion
@@ -150,10 +167,11 @@ struct TreeStats {
     double dp = 0, du = 0, dv = 0, denominator = 0, min_distance = 0;  ///< dp: the smallest
     int depth = 0;
     uint64_t nodes = 0, leaves = 0, surface_leaves = 0, neighbor_leaves = 0,
-             max_depth_leaves = 0, pieces = 0;
+             max_depth_leaves = 0, pieces = 0,
+             caps = 0, capped_pieces = 0;  ///< convex caps, and the pieces that lie in one
     double build_seconds = 0;
-    /// step, sampling, extrema, octree, pieces, neighbours
-    double stage_seconds[6] = { 0, 0, 0, 0, 0, 0 };
+    /// step, sampling, extrema, octree, pieces, neighbours, convex caps
+    double stage_seconds[7] = { 0, 0, 0, 0, 0, 0, 0 };
     uint64_t memory_bytes = 0;
 };
 
@@ -163,6 +181,7 @@ struct Tree {
     std::vector<Domain> domains;      ///< surface leaves, the Embree primitives
     std::vector<Piece> pieces;
     std::vector<uint32_t> piece_index;
+    std::vector<ConvexCap> caps;      ///< what Piece::cap names
     double margin = 0;                ///< L_min * gamma: bound on the gap between samples
     double scale = 1;                 ///< size of the root domain
     TreeStats stats;
@@ -176,6 +195,7 @@ struct Tree {
     uint64_t memory_bytes() const {
         return sizeof(Tree) + nodes.size() * sizeof(Node) + domains.size() * sizeof(Domain) +
                pieces.size() * sizeof(Piece) + piece_index.size() * sizeof(uint32_t) +
+               caps.size() * sizeof(ConvexCap) +
                bounds.size() * sizeof(Boxf);
     }
 };

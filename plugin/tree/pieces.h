@@ -217,6 +217,7 @@ public:
         // Around an edge collapsed to a point the iteration works in polar
         // coordinates about it (DomainIteration::PolarChart)
         pc.pole = NoPole;
+        pc.cap = NoCap;  // (convex_caps.h names it)
         const bool reaches[4] = { pc.u0 <= S.u_min, pc.u1 >= S.u_max, pc.v0 <= S.v_min,
                                   pc.v1 >= S.v_max };
         for (int k = 0; k < 4 && pc.pole == NoPole; ++k)

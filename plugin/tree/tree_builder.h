@@ -11,12 +11,15 @@
                                                          (optionally: normals)
     Seeds    PieceMaker::make_pieces()                   what the per-domain
                                                          iteration starts from
+             ConvexCaps::find_caps()                     pieces one tangent
+                                                         plane settles together
     Stage 3  NeighbourInclusion::include_face_neighbours()  the majorant approach
 */
 
 #pragma once
 
 #include "tree/neighbour_inclusion.h"
+#include "tree/convex_caps.h"
 #include "tree/pieces.h"
 
 #include <chrono>
@@ -47,6 +50,8 @@ public:
         octree.build_octree();      lap(3);
         PieceMaker(m_s, grid, octree, m_p, m_tree).make_pieces();
         lap(4);
+        ConvexCaps(m_s, m_tree).find_caps();
+        lap(6);
         NeighbourInclusion stage3(octree.node_boxes(), m_tree);
         if (m_p.neighbors)
             stage3.include_face_neighbours();

@@ -330,6 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(the default run holds them when it is installed)")
     s.add_argument("--random", type=_count(0), default=0,
                    help="also this many random smooth surfaces, 2 000 rays each against 700 x 700 meshes")
+    s.add_argument("--spawned", action="store_true",
+                   help="rays spawned from the shape's own hits (as Mitsuba spawns bounces and shadow "
+                   "rays), in random directions to either side, against the mesh's first crossing beyond "
+                   "1e-3 of the diagonal; a hit nearer than 1e-6 of it where the ray left counts as acne (the CAD parts "
+                   "are hunted from afar still)")
     s.add_argument("--seed", type=_count(0), default=0)
     s.add_argument("--markdown", help="also write the catalog's table (Markdown) to this file")
     s.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")

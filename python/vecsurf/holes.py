@@ -10,6 +10,15 @@ surface* is one whose point lies farther than FAR_TOL of the diagonal from F.
 CAD parts (the test parts of `cad_parts`, with the cad extra) are hunted
 against Open CASCADE's own mesh of them instead (`hunt_part`).
 
+With `spawned` the rays start on the surface, as Mitsuba spawns bounces and
+shadow rays (`spawn_ray` from the shape's own hits), in random directions to
+either side, a third of them within 15 degrees of the tangent plane. The truth
+is then the mesh's first crossing beyond SPAWN_SKIP of the diagonal (nearer,
+the mesh meets its own chords); a hit of the shape nearer than ACNE of the
+diagonal at the (u, v) the ray was spawned from (within 1e-3 of the ranges)
+is acne, counted with the holes. (Nearer hits elsewhere are real: at Dini's
+cuspidal edge two sheets lie 1e-4 apart.)
+
 `python -m vecsurf holes` runs the whole catalog (`--rays`, `--only NAME`,
 `--parts` for the CAD parts alone, `--random N` for random smooth surfaces);
 the tests run a subset.
@@ -27,6 +36,8 @@ from .truth import Parametric, distance_to_surface, polish_hits, random_rays
 
 COS_FIRM = 0.05
 FAR_TOL = 1e-4
+SPAWN_SKIP = 1e-3
+ACNE = 1e-6
 
 # A catalog of classic surfaces, chosen for what breaks ray tracers: pinch
 # points and crossing sheets (immersions), cusps and cuspidal edges, apices
@@ -140,6 +151,7 @@ class HuntResult:
     misses: int = 0
     farther: int = 0
     off_surface: int = 0
+    acne: int = 0
     tree_mb: float = 0.0
     load_seconds: float = 0.0
     worst: list = field(default_factory=list)  # (o, d, true t, shape's t) of some holes
@@ -147,7 +159,7 @@ class HuntResult:
     def row(self) -> str:
         return (f"{self.name:18s} tree {self.tree_mb:6.2f} MB  load {self.load_seconds:6.2f} s  "
                 f"rays {self.rays:6d}  firm {self.firm:6d}  holes {self.holes:4d} "
-                f"(misses {self.misses}, farther {self.farther})  off-surface {self.off_surface}")
+                f"(misses {self.misses}, farther {self.farther}, acne {self.acne})  off-surface {self.off_surface}")
 
 
 def _mesh(surface: Parametric, n: int):
@@ -194,9 +206,10 @@ def _patch_mesh(ps: PatchSet, n: int):
 
 
 def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, seed: int = 0,
-                 keep: int = 5) -> HuntResult:
+                 keep: int = 5, spawned: bool = False) -> HuntResult:
     """The hunt on a Bezier patch file: each mesh hit polished by Newton on
-    its own patch, each hit of the shape checked to lie on the patch it names."""
+    its own patch, each hit of the shape checked to lie on the patch it names
+    (`spawned`: as in hunt)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -215,10 +228,17 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     mesh_scene = mi.load_dict({"type": "scene", "m": mesh})
     rng = np.random.default_rng(seed)
     o, d = random_rays(rays, lo, hi, rng)
-    si = mesh_scene.ray_intersect(mi_rays(o, d))
+    skip = 0.0
+    if spawned:
+        o, d, uv0 = spawn_from_hits(scene, o, d, rng)
+        rays = res.rays = len(o)
+        skip = SPAWN_SKIP * diag
+    len_d = np.linalg.norm(d.astype(np.float64), axis=1)
+    o_mesh = (o.astype(np.float64) + (skip / len_d)[:, None] * d).astype(np.float32)
+    si = mesh_scene.ray_intersect(mi_rays(o_mesh, d))
     dr.eval(si.t, si.uv, si.prim_index)
     mv = np.array(si.is_valid())
-    mt = np.array(si.t, np.float64)
+    mt = np.array(si.t, np.float64) + skip / len_d
     uv = np.stack([np.array(si.uv[0], np.float64), np.array(si.uv[1], np.float64)], 1)
     patch = np.array(si.prim_index) // per_patch
     # Newton on F(u, v) - o - t d = 0 per patch, in float64
@@ -248,10 +268,16 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     si2 = scene.ray_intersect(mi_rays(o, d))
     dr.eval(si2.t, si2.p, si2.uv, si2.prim_index)
     sv, st = np.array(si2.is_valid()), np.array(si2.t, np.float64)
+    acne = np.zeros_like(sv)
+    if spawned:
+        firm &= ~(sv & (st * len_d < skip))
+        suv = np.stack([np.array(si2.uv[i], np.float64) for i in range(2)], axis=1)
+        acne = sv & (st * len_d < ACNE * diag) & _at(suv, uv0)
     miss = firm & ~sv
     far = firm & sv & (st > tt + FAR_TOL * diag)
     res.firm, res.misses, res.farther = int(firm.sum()), int(miss.sum()), int(far.sum())
-    res.holes = res.misses + res.farther
+    res.acne = int(acne.sum())
+    res.holes = res.misses + res.farther + res.acne
     # every hit of the shape on its patch: (prim_index, uv) name the patch and
     # its (u, v) as the figure encodes them; Gauss-Newton from there to F
     sp = np.stack([np.array(si2.p[i], np.float64) for i in range(3)], 1)
@@ -272,15 +298,49 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
         dist[sel] = np.linalg.norm(ps.derivatives(int(kk), u, v)[0] - p, axis=1)
     off = sv & ~(dist <= FAR_TOL * diag)
     res.off_surface = int(np.count_nonzero(off))
-    bad = np.flatnonzero(miss | far | off)[:keep]
+    bad = np.flatnonzero(miss | far | off | acne)[:keep]
     res.worst = [(o[i].tolist(), d[i].tolist(), float(tt[i]), float(st[i]) if sv[i] else None)
                  for i in bad]
     return res
 
 
+def spawn_from_hits(scene, o, d, rng):
+    """Rays spawned from the hits of (o, d) on `scene` (Mitsuba's spawn_ray):
+    their origins and directions (float32) and the hits' uv, for the rays
+    that hit."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .truth import mi_rays
+
+    si = scene.ray_intersect(mi_rays(np.asarray(o, np.float32), np.asarray(d, np.float32)))
+    n = np.stack([np.array(si.n[i], dtype=np.float64) for i in range(3)], axis=1)
+    keep = np.array(si.is_valid()) & np.all(np.isfinite(n), axis=1)
+    k = len(o)
+    side = np.cross(n, rng.normal(size=(k, 3)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True) + 1e-300
+    shallow = rng.random(k) < 1 / 3
+    elevation = np.radians(np.where(shallow, rng.uniform(0.5, 15, k), rng.uniform(15, 90, k)))
+    sign = rng.choice([-1.0, 1.0], k)
+    w = np.cos(elevation)[:, None] * side + (sign * np.sin(elevation))[:, None] * n
+    ray = si.spawn_ray(mi.Vector3f(*[mi.Float(w[:, i].astype(np.float32)) for i in range(3)]))
+    dr.eval(ray.o, ray.d, si.uv)
+    o2 = np.stack([np.array(ray.o[i]) for i in range(3)], axis=1).astype(np.float32)
+    d2 = np.stack([np.array(ray.d[i]) for i in range(3)], axis=1).astype(np.float32)
+    uv = np.stack([np.array(si.uv[i], np.float64) for i in range(2)], axis=1)
+    return o2[keep], d2[keep], uv[keep]
+
+
+def _at(uv, uv0, tol=1e-3):
+    """uv within tol of uv0 (coordinates in [0, 1], either way round)."""
+    g = np.abs(uv - uv0)
+    return np.all(np.minimum(g, 1 - g) <= tol, axis=1)
+
+
 def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed: int = 0,
-         keep: int = 5) -> HuntResult:
-    """Random rays against `shape` (a vectorsurface dict) and its truth."""
+         keep: int = 5, spawned: bool = False) -> HuntResult:
+    """Random rays against `shape` (a vectorsurface dict) and its truth; with
+    `spawned`, rays spawned from the shape's hits of them (module docstring)."""
     import mitsuba as mi
 
     from .truth import trace
@@ -298,7 +358,15 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
     mesh_scene = mi.load_dict({"type": "scene", "m": mesh})
     rng = np.random.default_rng(seed)
     o, d = random_rays(rays, lo, hi, rng)
-    mv, mt, _, _, muv = trace(mesh_scene, o, d)
+    skip = 0.0
+    if spawned:
+        o, d, uv0 = spawn_from_hits(scene, o, d, rng)
+        res.rays = len(o)
+        skip = SPAWN_SKIP * diag
+    len_d = np.linalg.norm(d.astype(np.float64), axis=1)  # (t is in units of d)
+    o_mesh = (o.astype(np.float64) + (skip / len_d)[:, None] * d).astype(np.float32)
+    mv, mt, _, _, muv = trace(mesh_scene, o_mesh, d)
+    mt = mt + skip / len_d
     th, tt, tn = polish_hits(surface, o, d, mv, mt, muv)
     # where polishing failed the mesh's own hit is the truth (its chord error is tiny)
     tt = np.where(th, tt, np.where(mv, mt, np.inf))
@@ -307,16 +375,21 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
     cos = np.abs(np.sum(dd * tn, axis=1))
     firm = truth_hit & th & (cos >= COS_FIRM)
     sv, st, _, sp, suv = trace(scene, o, d)
+    if spawned:
+        # a crossing the truth did not look at (nearer than the skip) answers for itself
+        firm &= ~(sv & (st * len_d < skip))
     miss = firm & ~sv
     far = firm & sv & (st > tt + FAR_TOL * diag)
+    acne = sv & (st * len_d < ACNE * diag) & _at(suv, uv0) if spawned else np.zeros_like(sv)
     res.firm = int(firm.sum())
     res.misses = int(miss.sum())
     res.farther = int(far.sum())
-    res.holes = res.misses + res.farther
+    res.acne = int(acne.sum())
+    res.holes = res.misses + res.farther + res.acne
     if sv.any():
         dist = distance_to_surface(surface, sp[sv], suv[sv])
         res.off_surface = int(np.count_nonzero(~(dist <= FAR_TOL * diag)))
-    bad = np.flatnonzero(miss | far)[:keep]
+    bad = np.flatnonzero(miss | far | acne)[:keep]
     res.worst = [(o[i].tolist(), d[i].tolist(), float(tt[i]), float(st[i]) if sv[i] else None)
                  for i in bad]
     return res
@@ -429,6 +502,7 @@ def run(args) -> int:
 
     occ = cad_available()
     parts_only = getattr(args, "parts", False)
+    spawned = getattr(args, "spawned", False)
     if args.only is None and not parts_only:
         names = list(CATALOG) + list(PATCH_CATALOG) + (list(PARTS) if occ else [])
         if not occ:
@@ -447,9 +521,10 @@ def run(args) -> int:
         if name in PARTS:
             r = hunt_part(name, args.rays, args.seed)
         elif name in PATCH_CATALOG:
-            r = hunt_patches(name, PATCH_CATALOG[name](), args.rays, max(args.mesh_res // 3, 16), args.seed)
+            r = hunt_patches(name, PATCH_CATALOG[name](), args.rays, max(args.mesh_res // 3, 16), args.seed,
+                             spawned=spawned)
         else:
-            r = hunt(name, CATALOG[name], args.rays, args.mesh_res, args.seed)
+            r = hunt(name, CATALOG[name], args.rays, args.mesh_res, args.seed, spawned=spawned)
         total += r.holes + r.off_surface
         rows.append(r)
         print(r.row(), flush=True)
@@ -460,15 +535,16 @@ def run(args) -> int:
             f.write("| surface | tree | load | rays | firm rays | holes | off the surface |\n"
                     "|---|---|---|---|---|---|---|\n")
             for r in rows:
+                holes = f"{r.holes} (acne {r.acne})" if spawned else f"{r.holes}"
                 f.write(f"| {r.name.replace('_', ' ')} | {r.tree_mb:.2f} MB | {r.load_seconds:.2f} s | "
-                        f"{r.rays} | {r.firm} | {r.holes} | {r.off_surface} |\n")
+                        f"{r.rays} | {r.firm} | {holes} | {r.off_surface} |\n")
     rng = np.random.default_rng(args.seed)
     done = 0
     while done < args.random:
         shape = random_smooth_surface(rng)
         if degenerate(shape):
             continue
-        r = hunt(f"random {done}", shape, 2000, 700, args.seed + done)
+        r = hunt(f"random {done}", shape, 2000, 700, args.seed + done, spawned=spawned)
         done += 1
         total += r.holes + r.off_surface
         print(r.row(), flush=True)
