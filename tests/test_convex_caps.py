@@ -18,6 +18,7 @@ import pytest
 import mitsuba as mi
 
 from conftest import SPHERE, TORUS, mi_rays, random_rays, trace
+from vecsurf.holes import spawn_from_hits
 
 
 def caps(shape: dict) -> tuple[int, int, int]:
@@ -63,25 +64,9 @@ def test_convex_surfaces_are_mostly_caps(variant_llvm, name, shape, share):
     assert n <= held
 
 
-def _spawned(scene, o, d, rng, shallow=0.3):
-    """Rays spawned (Mitsuba's spawn_ray) from the hits of (o, d), to either
-    side, a share of them within 10 degrees of the tangent plane."""
-    import drjit as dr
-
-    si = scene.ray_intersect(mi_rays(o, d))
-    n = np.stack([np.array(si.n[i], np.float64) for i in range(3)], axis=1)
-    ok = np.array(si.is_valid())
-    k = len(o)
-    side = np.cross(n, rng.normal(size=(k, 3)))
-    side /= np.linalg.norm(side, axis=1, keepdims=True) + 1e-300
-    elev = np.radians(np.where(rng.random(k) < shallow, rng.uniform(0.5, 10, k), rng.uniform(10, 90, k)))
-    sign = rng.choice([-1.0, 1.0], k)
-    w = np.cos(elev)[:, None] * side + (sign * np.sin(elev))[:, None] * n
-    ray = si.spawn_ray(mi.Vector3f(*[mi.Float(w[:, i].astype(np.float32)) for i in range(3)]))
-    dr.eval(ray.o, ray.d)
-    o2 = np.stack([np.array(ray.o[i]) for i in range(3)], axis=1).astype(np.float32)
-    d2 = np.stack([np.array(ray.d[i]) for i in range(3)], axis=1).astype(np.float32)
-    return o2[ok], d2[ok], sign[ok]
+def _blocked(scene, o, d):
+    """scene.ray_test (the shadow rays' any-hit walk) of the rays (o, d)."""
+    return np.array(scene.ray_test(mi_rays(o, d)), dtype=bool)
 
 
 @pytest.mark.parametrize("scale, offset", [(1.0, 0.0), (1e-3, 0.0), (1e3, 0.0), (1.0, 1e3)],
@@ -89,13 +74,13 @@ def _spawned(scene, o, d, rng, shallow=0.3):
 def test_rays_spawned_from_an_ellipsoid(variant_llvm, scale, offset):
     """Out of the ellipsoid: no hit at all. Into it: the far side, at the
     quadratic's root (relative error 1e-5), however shallow (down to 0.5
-    degrees) the ray leaves."""
+    degrees) the ray leaves; as shadow rays, blocked exactly when they go in."""
     shape = ellipsoid(scale, offset)
     scene = mi.load_dict({"type": "scene", "s": shape})
     rng = np.random.default_rng(5)
     c = np.array([offset, 0.0, 0.0])
     o, d = random_rays(20_000, c - 1.1 * scale, c + 1.1 * scale, rng)
-    o2, d2, sign = _spawned(scene, o.astype(np.float32), d.astype(np.float32), rng)
+    o2, d2, _, sign = spawn_from_hits(scene, o, d, rng)
     assert len(o2) > 5000
     valid, t, _, _, _ = trace(scene, o2, d2)
     # the quadratic in the ellipsoid's unit-sphere frame, in float64
@@ -113,6 +98,9 @@ def test_rays_spawned_from_an_ellipsoid(variant_llvm, scale, offset):
     assert np.count_nonzero(into & ~valid) == 0, "far sides missed"
     err = np.abs(t[into] - t_far[into]) / scale
     assert err.max() <= 1e-5, f"t error {err.max():.2e}"
+    blocked = _blocked(scene, o2, d2)
+    assert np.count_nonzero(blocked & ~into) == 0, "shadow rays that leave the ellipsoid blocked"
+    assert np.count_nonzero(into & ~blocked) == 0, "shadow rays into the ellipsoid not blocked"
 
 
 def _quartic_roots(o, d, R=1.0, r=0.35):
@@ -139,11 +127,12 @@ def _quartic_roots(o, d, R=1.0, r=0.35):
 def test_rays_spawned_from_a_torus(variant_llvm):
     """Spawned from anywhere on the torus, to either side: the first crossing
     beyond 1e-3 (the quartic's) is found where the crossing is firm (|cos| >=
-    0.05), and no ray hits where the quartic has no root beyond 1e-4."""
+    0.05), and no ray hits where the quartic has no root beyond 1e-4; as
+    shadow rays, blocked where it is crossed, free where it has no root."""
     scene = mi.load_dict({"type": "scene", "s": TORUS})
     rng = np.random.default_rng(9)
     o, d = random_rays(30_000, [-1.4, -1.4, -0.4], [1.4, 1.4, 0.4], rng)
-    o2, d2, _ = _spawned(scene, o.astype(np.float32), d.astype(np.float32), rng)
+    o2, d2, _, _ = spawn_from_hits(scene, o, d, rng)
     valid, t, _, _, _ = trace(scene, o2, d2)
     roots = _quartic_roots(o2, d2)
     beyond = np.where(roots > 1e-3, roots, np.inf).min(axis=1)
@@ -158,3 +147,6 @@ def test_rays_spawned_from_a_torus(variant_llvm):
     assert np.count_nonzero(firm & ~valid) == 0, "crossings missed"
     assert np.abs(t[firm] - beyond[firm]).max() <= 1e-5
     assert np.count_nonzero(valid & ~np.isfinite(some)) == 0, "hits where the torus is not"
+    blocked = _blocked(scene, o2, d2)
+    assert np.count_nonzero(firm & ~blocked) == 0, "shadow rays through the torus not blocked"
+    assert np.count_nonzero(blocked & ~np.isfinite(some)) == 0, "shadow rays blocked where the torus is not"

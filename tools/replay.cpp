@@ -26,6 +26,8 @@
     prints, per ray of each kind, what the iteration did (docs/performance.md).
     Timings on a shared machine wander; instructions do not:
         valgrind --tool=callgrind --toggle-collect='*replay_kind*' build/vecsurf_replay torus 1
+    (each kind is replayed twice: once timed, once for the floor's seeds);
+    VECSURF_KIND=k replays kind k alone, once (one kind's instructions).
 */
 
 #include "tree/tree_builder.h"
@@ -419,7 +421,9 @@ int main(int argc, char **argv) {
         return med;
     };
     double total = 0;
-    for (int k = 0; k < Kinds; ++k) total += measure(kinds[k], [&] { return replay_kind(tr, rays, k); });
+    const int only_kind = getenv("VECSURF_KIND") ? atoi(getenv("VECSURF_KIND")) : -1;
+    for (int k = 0; k < Kinds; ++k)
+        if (only_kind < 0 || only_kind == k) total += measure(kinds[k], [&] { return replay_kind(tr, rays, k); });
     printf("all rays %.1f ms\n", total * 1e3);
     std::vector<double> walk;
     for (int r = 0; r < repeats; ++r) {
@@ -459,7 +463,7 @@ int main(int argc, char **argv) {
             printf("  against the closed form: %zu of %zu disagree on hit or miss, t within %.2g\n", wrong, far, worst);
         }
     }
-    if (which == "teapot" && !dump_path) return 0;
+    if ((which == "teapot" && !dump_path) || only_kind >= 0) return 0;
     // The seeds of one replay of every kind, then the closed-form Newton from them
     std::vector<NewtonSeed> seeds;
     newton_seeds = &seeds;

@@ -41,7 +41,8 @@ struct Counters {
              grazing = 0,       ///< settled at the point a grazing ray passes closest
              graze_miss = 0, graze_far = 0, graze_other = 0,  ///< tried there: Newton found no root, the farther, another
              closest_evals = 0,  ///< evaluations of closest_point
-             cap_passed = 0, cap_skipped = 0;  ///< convex caps a ray passed; pieces not visited for it
+             cap_passed = 0, cap_skipped = 0,  ///< convex caps a ray passed; pieces not visited for it
+             deferred_into = 0;  ///< shadow rays' origin pieces left for later: the ray goes into their bend
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -295,6 +296,16 @@ private:
         clip_box(ray, pr.inv_d, pc.aabb, box_t.lo, box_t.hi);
         box_t.lo -= pr.separation;
         box_t.hi += pr.separation;
+        if (defer && pa <= pr.origin_zone && pc.one_sided && Model::into_bend(pr, pc)) {
+            /* A shadow ray spawned from a convex piece into the side it
+               bends to (a ray into a sphere): no plane at its origin proves
+               it leaves, and a root on the far side answers it first. Left
+               for later, with nothing evaluated (sphere -6.6%, torus -2.7%
+               of the replay's instructions) */
+            VECSURF_COUNT(deferred_into);
+            h.deferred = true;
+            return h;
+        }
         Model model(pr, pc);
         Outcome at;  // F where the model puts the origin of a ray spawned from the piece
         if (pa <= pr.origin_zone && (pc.one_sided || pc.cap != NoCap)) {
@@ -313,9 +324,11 @@ private:
                 VECSURF_COUNT(evals);
                 at.last = S.eval(at.last_u, at.last_v);
                 at.evaluated = true;
-                if (passes_cap(pr, pc, at)) return h.answer();
+                // (on the piece itself nearest_by_tangent_plane tries the cap first)
+                const bool on_piece = pc.one_sided && in_rect(pc, at.last_u, at.last_v);
+                if (!on_piece && passes_cap(pr, pc, at)) return h.answer();
                 if (!pc.one_sided) at = Outcome();
-                else if (!in_rect(pc, at.last_u, at.last_v)) {
+                else if (!on_piece) {
                     at.last_u = clamp(at.last_u, pc.u0, pc.u1);
                     at.last_v = clamp(at.last_v, pc.v0, pc.v1);
                     VECSURF_COUNT(evals);
@@ -480,6 +493,14 @@ private:
                 auv[k] = dot(*e[k], pc.fuv);
                 avv[k] = dot(*e[k], pc.fvv);
             }
+        }
+
+        /// The ray runs into the side the piece bends to (of the plane of
+        /// its mean normal).
+        static bool into_bend(const PreparedRay &r, const Piece &pc) {
+            const Vec3 n0(pc.n0);
+            const double bend = dot(n0, Vec3(pc.fuu)) + dot(n0, Vec3(pc.fvv)), nd = dot(n0, r.ray.d);
+            return bend < 0.0 ? nd < 0.0 : bend > 0.0 && nd > 0.0;
         }
 
         /// The ray passes under the model's point e (on the side it bends to)

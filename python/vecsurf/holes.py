@@ -230,7 +230,7 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     o, d = random_rays(rays, lo, hi, rng)
     skip = 0.0
     if spawned:
-        o, d, uv0 = spawn_from_hits(scene, o, d, rng)
+        o, d, uv0, _ = spawn_from_hits(scene, o, d, rng)
         rays = res.rays = len(o)
         skip = SPAWN_SKIP * diag
     len_d = np.linalg.norm(d.astype(np.float64), axis=1)
@@ -306,8 +306,8 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
 
 def spawn_from_hits(scene, o, d, rng):
     """Rays spawned from the hits of (o, d) on `scene` (Mitsuba's spawn_ray):
-    their origins and directions (float32) and the hits' uv, for the rays
-    that hit."""
+    their origins and directions (float32), the hits' uv and the side each
+    leaves to (+1: the normal's), for the rays that hit."""
     import drjit as dr
     import mitsuba as mi
 
@@ -328,7 +328,7 @@ def spawn_from_hits(scene, o, d, rng):
     o2 = np.stack([np.array(ray.o[i]) for i in range(3)], axis=1).astype(np.float32)
     d2 = np.stack([np.array(ray.d[i]) for i in range(3)], axis=1).astype(np.float32)
     uv = np.stack([np.array(si.uv[i], np.float64) for i in range(2)], axis=1)
-    return o2[keep], d2[keep], uv[keep]
+    return o2[keep], d2[keep], uv[keep], sign[keep]
 
 
 def _at(uv, uv0, tol=1e-3):
@@ -360,7 +360,7 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
     o, d = random_rays(rays, lo, hi, rng)
     skip = 0.0
     if spawned:
-        o, d, uv0 = spawn_from_hits(scene, o, d, rng)
+        o, d, uv0, _ = spawn_from_hits(scene, o, d, rng)
         res.rays = len(o)
         skip = SPAWN_SKIP * diag
     len_d = np.linalg.norm(d.astype(np.float64), axis=1)  # (t is in units of d)
