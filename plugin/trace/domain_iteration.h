@@ -300,8 +300,7 @@ private:
             /* A shadow ray spawned from a convex piece into the side it
                bends to (a ray into a sphere): no plane at its origin proves
                it leaves, and a root on the far side answers it first. Left
-               for later, with nothing evaluated (sphere -6.6%, torus -2.7%
-               of the replay's instructions) */
+               for later, with nothing evaluated */
             VECSURF_COUNT(deferred_into);
             h.deferred = true;
             return h;
@@ -495,22 +494,27 @@ private:
             }
         }
 
+        /// Which way the model bends along the piece's mean normal n0 (< 0:
+        /// away from it).
+        static double bend(const Piece &pc) {
+            const Vec3 n0(pc.n0);
+            return dot(n0, Vec3(pc.fuu)) + dot(n0, Vec3(pc.fvv));
+        }
+
         /// The ray runs into the side the piece bends to (of the plane of
         /// its mean normal).
         static bool into_bend(const PreparedRay &r, const Piece &pc) {
-            const Vec3 n0(pc.n0);
-            const double bend = dot(n0, Vec3(pc.fuu)) + dot(n0, Vec3(pc.fvv)), nd = dot(n0, r.ray.d);
-            return bend < 0.0 ? nd < 0.0 : bend > 0.0 && nd > 0.0;
+            const double b = bend(pc), nd = dot(Vec3(pc.n0), r.ray.d);
+            return b < 0.0 ? nd < 0.0 : b > 0.0 && nd > 0.0;
         }
 
         /// The ray passes under the model's point e (on the side it bends to)
         /// by more than the piece's thickness.
         static bool under(const PreparedRay &r, const Piece &pc, const SurfacePoint &e) {
             const Vec3 n0(pc.n0);
-            const double bend = dot(n0, Vec3(pc.fuu)) + dot(n0, Vec3(pc.fvv));
             const Vec3 w = e.p - r.ray.o;
             const double depth = dot(w - r.ray.d * (dot(w, r.ray.d) * r.inv_dd), n0);  // of the ray below e along n0
-            return (bend < 0.0 ? depth : -depth) > 0.1 * (double) (pc.h1 - pc.h0);
+            return (bend(pc) < 0.0 ? depth : -depth) > 0.1 * (double) (pc.h1 - pc.h0);
         }
 
         /// F, F_u, F_v of the model (the piece's Taylor polynomial) at (u, v).
