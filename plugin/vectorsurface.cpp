@@ -164,6 +164,14 @@ where it cannot decide), so that the hit is the nearest root on any C^1 surface
      reports no hit, so the shape is invisible and a render times the walk
      and Mitsuba's callback alone. (Default: |false|)
 
+ * - spawn_origins
+   - |bool|
+   - Each thread keeps the shape's last hit per lane of its ray packets, so that
+     the shadow rays and bounces a path spawns there start from F evaluated once
+     at that hit (``OriginLanes`` in ``tree_traversal.h``). |false| for
+     benchmarks and tests: every spawned ray finds its origin's point itself.
+     The answers are the same. (Default: |true|)
+
  * - to_world
    - |transform|
    - Object to world transformation: any affine map, non-uniform scales and shears
@@ -301,6 +309,7 @@ public:
         m_options.flip_normals = props.get<bool>("flip_normals", false);
         m_options.compute_all = props.get<bool>("compute_all", false);
         m_traversal_only = props.get<bool>("traversal_only", false);
+        m_spawn_origins = props.get<bool>("spawn_origins", true);
         std::string emitter_sampling = props.get<std::string>("emitter_sampling", "solid_angle");
         if (emitter_sampling != "solid_angle" && emitter_sampling != "area")
             Throw("vectorsurface: parameter 'emitter_sampling' is \"%s\": give \"solid_angle\" "
@@ -759,11 +768,21 @@ public:
     //! @{ \name Ray tracing routines
     // =============================================================
 
-    /// One ray through the whole tree: (valid, t, the encoded prim_uv).
-    bool trace(const vecsurf::RayD &ray, bool any_hit, float &t, float uv[2]) const {
+    /// The calling thread's last hits per packet lane (tree_traversal.h).
+    static vecsurf::OriginLanes &origin_lanes() {
+        static thread_local vecsurf::OriginLanes lanes;
+        return lanes;
+    }
+
+    /// One ray through the whole tree: (valid, t, the encoded prim_uv). In
+    /// `lanes` (if given) lane i keeps its hit for the rays spawned there.
+    bool trace(const vecsurf::RayD &ray, bool any_hit, float &t, float uv[2],
+               vecsurf::OriginLanes *lanes = nullptr, size_t i = 0) const {
         vecsurf::RayD r = ray;
         r.o = r.o - m_offset;  // into the tree's frame
-        vecsurf::Hit h = m_shared->traversal->intersect(r, any_hit, m_traversal_only);
+        const vecsurf::TreeTraversal &walk = *m_shared->traversal;
+        vecsurf::Hit h = lanes ? lanes->intersect(walk, i, r, any_hit, m_traversal_only)
+                               : walk.intersect(r, any_hit, m_traversal_only);
         if (!h.valid()) return false;
         uint32_t surface = tree().domains[h.domain].surface;
         const vecsurf::Surface &S = m_figure.surfaces[surface];
@@ -798,6 +817,7 @@ public:
             dr::store_aligned(in[6], ray.maxt);
             alignas(64) uint32_t live[N], found[N];
             dr::store_aligned(live, dr::select(active, UInt32P(1), UInt32P(0)));
+            vecsurf::OriginLanes *lanes = m_spawn_origins ? &origin_lanes() : nullptr;
             for (size_t i = 0; i < N; ++i) {
                 found[i] = 0;
                 out[0][i] = dr::Infinity<float>;
@@ -808,7 +828,7 @@ public:
                 r.d = vecsurf::Vec3(in[3][i], in[4][i], in[5][i]);
                 r.maxt = in[6][i];
                 float uv[2];
-                if (trace(r, any_hit, out[0][i], uv)) {
+                if (trace(r, any_hit, out[0][i], uv, lanes, i)) {
                     found[i] = 1;
                     out[1][i] = uv[0];
                     out[2][i] = uv[1];
@@ -820,7 +840,7 @@ public:
                      UInt32P((uint32_t) -1), UInt32P(0u) };
         } else {
             float t, uv[2];
-            if (!active || !trace(to_double(ray), any_hit, t, uv))
+            if (!active || !trace(to_double(ray), any_hit, t, uv, m_spawn_origins ? &origin_lanes() : nullptr))
                 return { false, dr::Infinity<FloatP>, Point2fP(0.f), (uint32_t) -1, 0 };
             return { true, (FloatP) t, Point2fP(uv[0], uv[1]), (uint32_t) -1, 0u };
         }
@@ -996,6 +1016,8 @@ public:
             << " excluded " << vecsurf::counters.excluded << " searches "
             << vecsurf::counters.searches << " boxes " << vecsurf::counters.boxes << " tiny "
             << vecsurf::counters.tiny << " overflow " << vecsurf::counters.overflow
+            << " cap_passed " << vecsurf::counters.cap_passed
+            << " origin_known " << vecsurf::counters.origin_known
             << "," << std::endl
 #endif
             << "  to_world = " << string::indent(m_to_world, 13) << "," << std::endl
@@ -1118,6 +1140,7 @@ private:
     vecsurf::Box m_surface_bounds;  ///< what bbox() reports
     typename FigureInteraction<Float, Spectrum>::Options m_options;
     bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)
+    bool m_spawn_origins = true;    ///< lanes keep their last hit (OriginLanes)
     std::string m_formula;          ///< how F is evaluated: compiled, or why interpreted
 
     MI_TRAVERSE_CB(Base)

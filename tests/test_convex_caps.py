@@ -124,6 +124,19 @@ def _quartic_roots(o, d, R=1.0, r=0.35):
     return np.sort(t, axis=1)
 
 
+def torus_crossings(o, d):
+    """Along o + t d: the torus quartic's first root beyond 1e-3 (inf: none),
+    its first beyond 1e-4, and |cos| of the ray with the normal at the first."""
+    roots = _quartic_roots(o, d)
+    beyond = np.where(roots > 1e-3, roots, np.inf).min(axis=1)
+    some = np.where(roots > 1e-4, roots, np.inf).min(axis=1)
+    p = o + np.where(np.isfinite(beyond), beyond, 0)[:, None] * d
+    rho = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
+    n = p - np.stack([p[:, 0] / rho, p[:, 1] / rho, np.zeros(len(p))], 1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return beyond, some, np.abs(np.sum(n * d, 1)) / np.linalg.norm(d, axis=1)
+
+
 def test_rays_spawned_from_a_torus(variant_llvm):
     """Spawned from anywhere on the torus, to either side: the first crossing
     beyond 1e-3 (the quartic's) is found where the crossing is firm (|cos| >=
@@ -134,14 +147,7 @@ def test_rays_spawned_from_a_torus(variant_llvm):
     o, d = random_rays(30_000, [-1.4, -1.4, -0.4], [1.4, 1.4, 0.4], rng)
     o2, d2, _, _ = spawn_from_hits(scene, o, d, rng)
     valid, t, _, _, _ = trace(scene, o2, d2)
-    roots = _quartic_roots(o2, d2)
-    beyond = np.where(roots > 1e-3, roots, np.inf).min(axis=1)
-    some = np.where(roots > 1e-4, roots, np.inf).min(axis=1)
-    p = o2 + np.where(np.isfinite(beyond), beyond, 0)[:, None] * d2
-    rho = np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2)
-    n = p - np.stack([p[:, 0] / rho, p[:, 1] / rho, np.zeros(len(p))], 1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    cos = np.abs(np.sum(n * d2, 1)) / np.linalg.norm(d2, axis=1)
+    beyond, some, cos = torus_crossings(o2, d2)
     firm = np.isfinite(beyond) & (cos >= 0.05) & ~(valid & (t < 1e-3))
     assert firm.sum() > 3000
     assert np.count_nonzero(firm & ~valid) == 0, "crossings missed"

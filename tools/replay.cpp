@@ -36,11 +36,13 @@
 
 #include <algorithm>
 #include <chrono>
+#include <deque>
 #include <limits>
 #include <cstdio>
 #include <cstring>
 #include <random>
 #include <string>
+#include <unordered_set>
 #include <tuple>
 
 using namespace vecsurf;
@@ -73,6 +75,11 @@ struct Ray {
     int kind;
     bool any_hit;
     RayD ray;
+    /// The shape's hit the ray is spawned from, as the plugin remembers it
+    /// per lane (none with VECSURF_NO_ORIGIN); `first`: the first ray
+    /// spawned there in the replay's order, which evaluates F at it
+    OriginPoint *origin = nullptr;
+    bool first = false;
 };
 
 const char *kinds[] = { "camera", "bounce from shape", "bounce from floor", "shadow from shape",
@@ -82,8 +89,10 @@ constexpr int Kinds = 8;
 Vec3 unit(const Vec3 &v) { return v * (1.0 / norm(v)); }
 
 /// The bench's rays, traced once with the shape itself and the floor.
-std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const TreeTraversal &tr, int paths) {
+std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const TreeTraversal &tr, int paths,
+                            std::deque<OriginPoint> &origins) {
     std::vector<Ray> rays;
+    const bool use_origins = !getenv("VECSURF_NO_ORIGIN");
     std::mt19937 rng(7);
     std::uniform_real_distribution<double> U(0, 1);
     std::mt19937 rng2(11);  // the sky's own stream: the other rays stay as they were
@@ -98,9 +107,11 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
     for (int i = 0; i < paths; ++i) {
         Vec3 d = unit(fwd + right * ((2 * U(rng) - 1) * tf) + up * ((2 * U(rng) - 1) * tf)), o = cam;
         int from = 0;  // 0: the camera, 1: the shape, 2: the floor
+        OriginPoint *origin = nullptr;
         for (int depth = 0; depth < 3; ++depth) {
-            rays.push_back({ depth == 0 ? 0 : (from == 1 ? 1 : 2), false, { o, d, 1e30 } });
+            rays.push_back({ depth == 0 ? 0 : (from == 1 ? 1 : 2), false, { o, d, 1e30 }, origin });
             Hit h = tr.intersect(rays.back().ray, false);
+            const size_t spawned = rays.size();  // the rays from here on start at this hit
             double t_floor = d.z < 0 ? (-1.05 - o.z) / d.z : 1e30;
             if (t_floor < 0 || std::abs(o.x + t_floor * d.x) > 5 || std::abs(o.y + t_floor * d.y) > 5) t_floor = 1e30;
             Vec3 p, n;
@@ -112,10 +123,16 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
                 n = unit(n);
                 if (dot(n, d) > 0) n = n * -1.0;
                 from = 1;
+                if (use_origins) {
+                    origins.emplace_back();
+                    origin = &origins.back();
+                    tr.remember(rays.back().ray, h, *origin);
+                }
             } else if (t_floor < 1e30) {
                 p = o + d * t_floor;
                 n = Vec3(0, 0, 1);
                 from = 2;
+                origin = nullptr;
             } else {
                 break;
             }
@@ -135,6 +152,7 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
                 Vec3 w(r * std::cos(ph), r * std::sin(ph), z);
                 rays.push_back({ from == 1 ? 5 : 6, true, { spawn(p, n, w), w, 1e30 } });
             }
+            for (size_t k = spawned; k < rays.size(); ++k) rays[k].origin = origin;
             Vec3 t1 = unit(std::abs(n.x) > 0.5 ? cross(n, Vec3(0, 1, 0)) : cross(n, Vec3(1, 0, 0))), t2 = cross(n, t1);
             double r1 = U(rng), r2 = U(rng), rr = std::sqrt(r1), ph = 2 * M_PI * r2;
             d = t1 * (rr * std::cos(ph)) + t2 * (rr * std::sin(ph)) + n * std::sqrt(std::max(0.0, 1 - r1));
@@ -150,7 +168,8 @@ inline __attribute__((always_inline)) std::pair<size_t, size_t> replay(const Tre
     size_t n = 0, hits = 0;
     for (const Ray &q : rays)
         if (q.kind == kind) {
-            hits += tr.intersect(q.ray, q.any_hit).valid();
+            if (q.first) q.origin->evaluated = false;
+            hits += tr.intersect(q.ray, q.any_hit, false, q.origin).valid();
             ++n;
         }
     return { n, hits };
@@ -386,7 +405,15 @@ int main(int argc, char **argv) {
     Tree T = TreeBuilder(S, P).build();
     DomainIteration it(S, T);
     TreeTraversal tr(T, it);
-    const std::vector<Ray> rays = trace_rays(S, T, tr, 60000);
+    std::deque<OriginPoint> origins;
+    std::vector<Ray> rays = trace_rays(S, T, tr, 60000, origins);
+    {
+        // Each replay of every kind evaluates F once per origin, as a frame does
+        std::unordered_set<const OriginPoint *> seen;
+        for (int k = 0; k < Kinds; ++k)
+            for (Ray &q : rays)
+                if (q.kind == k && q.origin) q.first = seen.insert(q.origin).second;
+    }
     printf("%s: %zu rays, tree %lu bytes; median of %d replays, ns per ray\n", which.c_str(), rays.size(),
            (unsigned long) T.memory_bytes(), repeats);
     // Time `replay` (median of the repeats) and print its line, and with
@@ -414,9 +441,9 @@ int main(int argc, char **argv) {
                (c.plane_settled + c.plane_nearest) / N, c.grazing / N, c.departed / N, c.excluded / N,
                (c.whole_unique + c.whole_at_most_one) / N, c.whole_unknown / N);
         printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f; evaluations finding where a ray passes closest %.3f; "
-               "convex caps passed %.3f, pieces they spared %.3f\n",
+               "convex caps passed %.3f, pieces they spared %.3f; origins known %.3f\n",
                c.graze_miss / N, c.graze_far / N, c.graze_other / N, c.closest_evals / N, c.cap_passed / N,
-               c.cap_skipped / N);
+               c.cap_skipped / N, c.origin_known / N);
 #endif
         return med;
     };

@@ -42,7 +42,8 @@ struct Counters {
              graze_miss = 0, graze_far = 0, graze_other = 0,  ///< tried there: Newton found no root, the farther, another
              closest_evals = 0,  ///< evaluations of closest_point
              cap_passed = 0, cap_skipped = 0,  ///< convex caps a ray passed; pieces not visited for it
-             deferred_into = 0;  ///< shadow rays' origin pieces left for later: the ray goes into their bend
+             deferred_into = 0,  ///< shadow rays' origin pieces left for later: the ray goes into their bend
+             origin_known = 0;   ///< origins' tangent planes at the hit the ray was spawned from
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -90,6 +91,20 @@ struct Hit {
         u = Surface::wrap(u_, S.wrap_u, S.u_min, S.u_max);
         v = Surface::wrap(v_, S.wrap_v, S.v_min, S.v_max);
     }
+};
+
+/// Where the shape's last hit lies, for the rays Mitsuba spawns there (a
+/// shadow ray, a bounce): the point of F that the iteration found, so that
+/// their origin's tangent plane needs neither the model's seed nor a second
+/// search for it, and F evaluated there once (`evaluated`) for all of them.
+/// Any evaluated point of a piece serves its proofs; this one is the best.
+struct OriginPoint {
+    static constexpr uint32_t None = (uint32_t) -1;
+    uint32_t surface = None;
+    double u = 0.0, v = 0.0;  ///< unwrapped, as the iteration left them
+    Vec3 p;                   ///< o + t d of the hit, to know a ray starting there
+    SurfacePoint at;          ///< F at (u, v) once `evaluated`
+    bool evaluated = false;
 };
 
 /// Ray against box (a Box, or a Boxf for rays in single precision): narrows
@@ -206,6 +221,7 @@ public:
         double separation;  ///< two roots closer than this along the ray are one
         double origin_zone; ///< a root nearer than this along the ray is the origin's own surface
         mutable PassedCaps caps;
+        OriginPoint *origin = nullptr;  ///< the hit the ray was spawned from, if known
     };
 
     PreparedRay prepare(const RayD &r) const {
@@ -305,24 +321,25 @@ private:
             h.deferred = true;
             return h;
         }
-        Model model(pr, pc);
-        Outcome at;  // F where the model puts the origin of a ray spawned from the piece
+        Outcome at;  // F at the origin of a ray spawned from the piece
         if (pa <= pr.origin_zone && (pc.one_sided || pc.cap != NoCap)) {
             /* A ray that starts at the piece (spawned from it): the tangent
-               plane where the model puts the origin, one evaluation, shows
-               whether the piece falls away from the ray there (convex), or
-               its whole convex cap does: the origin may lie on a neighbour
-               of the piece in the cap, so the model's point is kept to the
-               cap's rectangle first */
+               plane at its origin shows whether the piece falls away from
+               the ray there (convex), or its whole convex cap does. The
+               origin is the hit it was spawned from when the shape knows it,
+               else where the model puts it (one evaluation), kept to the
+               cap's rectangle: it may lie on a neighbour of the piece */
             const Surface &S = m_s[pc.surface];
             if (pc.cap != NoCap) {
                 const ConvexCap &cap = m_tree.caps[pc.cap];
-                std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0, false);
-                at.last_u = clamp(at.last_u, cap.u0, cap.u1);
-                at.last_v = clamp(at.last_v, cap.v0, cap.v1);
-                VECSURF_COUNT(evals);
-                at.last = S.eval(at.last_u, at.last_v);
-                at.evaluated = true;
+                if (!from_origin(pr, pc, cap.u0, cap.u1, cap.v0, cap.v1, at)) {
+                    std::tie(at.last_u, at.last_v) = Model(pr, pc).seed(ray, pc, 0.0, false);
+                    at.last_u = clamp(at.last_u, cap.u0, cap.u1);
+                    at.last_v = clamp(at.last_v, cap.v0, cap.v1);
+                    VECSURF_COUNT(evals);
+                    at.last = S.eval(at.last_u, at.last_v);
+                    at.evaluated = true;
+                }
                 // (on the piece itself nearest_by_tangent_plane tries the cap first)
                 const bool on_piece = pc.one_sided && in_rect(pc, at.last_u, at.last_v);
                 if (!on_piece && passes_cap(pr, pc, at)) return h.answer();
@@ -333,14 +350,23 @@ private:
                     VECSURF_COUNT(evals);
                     at.last = S.eval(at.last_u, at.last_v);
                 }
-            } else {
-                std::tie(at.last_u, at.last_v) = model.seed(ray, pc, 0.0);
+            } else if (!from_origin(pr, pc, pc.u0, pc.u1, pc.v0, pc.v1, at)) {
+                std::tie(at.last_u, at.last_v) = Model(pr, pc).seed(ray, pc, 0.0);
                 VECSURF_COUNT(evals);
                 at.last = S.eval(at.last_u, at.last_v);
                 at.evaluated = true;
             }
             if (at.evaluated && nearest_by_tangent_plane(pr, pc, at, h, box_t)) return h;
         }
+        /* A ray spawned from a piece that is not convex (a saddle), at the
+           hit it was spawned from: no other root there if the piece is small
+           against its curvature along the ray, without Newton */
+        if (pa <= pr.origin_zone && !at.evaluated && pc.twice_differentiable &&
+            from_origin(pr, pc, pc.u0, pc.u1, pc.v0, pc.v1, at) && departed(pr, pc, at, box_t)) {
+            VECSURF_COUNT(departed);
+            return h.answer();
+        }
+        const Model model(pr, pc);
         /* A ray grazing a convex piece (a silhouette ray of the projective
            integrators), first where it passes closest, on the model and then
            on F: a ray running above the tangent plane there misses the piece
@@ -645,6 +671,27 @@ private:
             return true;
         }
         return false;
+    }
+
+    /// The hit the ray was spawned from, as `at`, if it lies on the piece's
+    /// surface in [u0, u1] x [v0, v1]; F there is evaluated once per hit.
+    bool from_origin(const PreparedRay &pr, const Piece &pc, double u0, double u1, double v0, double v1,
+                     Outcome &at) const {
+        OriginPoint *o = pr.origin;
+        if (!o || o->surface != pc.surface || !(o->u >= u0 && o->u <= u1 && o->v >= v0 && o->v <= v1))
+            return false;
+        if (!o->evaluated) {
+            VECSURF_COUNT(evals);
+            o->at = m_s[pc.surface].eval(o->u, o->v);
+            o->evaluated = finite(o->at);
+            if (!o->evaluated) return false;
+        }
+        VECSURF_COUNT(origin_known);
+        at.last_u = o->u;
+        at.last_v = o->v;
+        at.last = o->at;
+        at.evaluated = true;
+        return true;
     }
 
     /**

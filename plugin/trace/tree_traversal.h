@@ -21,6 +21,7 @@
 
 #include <drjit/packet.h>
 
+#include <atomic>
 #include <immintrin.h>
 #include <optional>
 
@@ -43,17 +44,25 @@ struct LeafPiece {
 class TreeTraversal {
 public:
     TreeTraversal(const Tree &tree, const DomainIteration &iteration)
-        : m_tree(tree), m_iteration(iteration) {
+        : m_tree(tree), m_iteration(iteration), m_serial(++serials()) {
         build();
     }
+
+    /// Unique to this walk over the process's life (OriginLanes' owner).
+    uint64_t serial() const { return m_serial; }
 
     /// The nearest root of o + t d = F(u, v), t in [0, maxt], over all
     /// domains; with `any_hit` (shadow rays) the first one found. With
     /// `traversal_only` the walk is done and every domain reports no root.
-    Hit intersect(const RayD &ray, bool any_hit, bool traversal_only = false) const {
+    /// `origin`: the last hit (remember()) of the ray's caller, used when
+    /// the ray starts there (a ray spawned from it).
+    Hit intersect(const RayD &ray, bool any_hit, bool traversal_only = false,
+                  OriginPoint *origin = nullptr) const {
         Hit best;
         VECSURF_COUNT(lanes);
         Walk walk(*this, ray);
+        if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
+            origin = nullptr;
         std::optional<DomainIteration::PreparedRay> pr;  // when a leaf is reached
         // Pieces the ray crosses at most once where that crossing is known (a
         // piece lies in several domains): nothing nearer there
@@ -67,7 +76,10 @@ public:
         int n_deferred = 0;
         auto visit = [&](int32_t leaf, bool defer) {
             const LeafPiece &lp = m_leaves[(size_t) leaf];
-            if (!pr) pr.emplace(m_iteration.prepare(ray));
+            if (!pr) {
+                pr.emplace(m_iteration.prepare(ray));
+                pr->origin = origin;
+            }
             pr->ray.maxt = std::min(ray.maxt, best.t);
             Box box = m_tree.domains[lp.domain].box.expanded(m_tree.margin);
             Hit h = m_iteration.intersect_piece(*pr, m_tree.pieces[lp.piece], box, any_hit, defer);
@@ -102,6 +114,22 @@ public:
         return best;
     }
 
+    /// The ray starts within 1e-3 of the scale of p (Mitsuba spawns rays 1e-6
+    /// to 1e-4 off the surface).
+    bool starts_at(const RayD &ray, const Vec3 &p) const {
+        const Vec3 w = ray.o - p;
+        return dot(w, w) <= 1e-6 * m_tree.scale * m_tree.scale;
+    }
+
+    /// Keep a hit of `ray` as the origin of the rays spawned from it.
+    void remember(const RayD &ray, const Hit &h, OriginPoint &o) const {
+        o.surface = m_tree.domains[h.domain].surface;
+        o.u = h.u_unwrapped;
+        o.v = h.v_unwrapped;
+        o.p = ray.o + ray.d * h.t;
+        o.evaluated = false;
+    }
+
     /// Pieces a shadow ray may leave for later (more are settled at once)
     static constexpr int Deferred = 16;
 
@@ -132,6 +160,11 @@ public:
     }
 
 private:
+    static std::atomic<uint64_t> &serials() {
+        static std::atomic<uint64_t> n{ 0 };
+        return n;
+    }
+
     static constexpr int32_t Empty = std::numeric_limits<int32_t>::min();
     /// Depth of the octree (<= 20) plus the levels that split a leaf of many
     /// surfaces (<= 7), times the 7 siblings each level leaves on the stack.
@@ -351,10 +384,42 @@ private:
 
     const Tree &m_tree;
     const DomainIteration &m_iteration;
+    const uint64_t m_serial;
     std::vector<WideNode> m_nodes;
     std::vector<LeafPiece> m_leaves;
     int32_t m_root = Empty;
     Box m_bounds;
+};
+
+/**
+ * The shape's last hit in each lane of a thread's ray packets. Mitsuba's
+ * frame kernel traces a path's rays in turn in the same lane of the same
+ * packet (the camera ray, then the shadow rays and the bounce spawned from
+ * its hit), so the lane's last hit is where its next rays start, and F there
+ * (evaluated once) gives their origin's tangent plane. A stale or foreign
+ * entry costs nothing but the test that the ray does not start at it.
+ */
+class OriginLanes {
+public:
+    static constexpr size_t Lanes = 16;
+
+    /// Trace lane i's ray; one that is not a shadow ray leaves its hit. (A
+    /// miss leaves the entry: the ray may have been spawned from another
+    /// shape that shares the tree, whose callback is still to come.)
+    Hit intersect(const TreeTraversal &walk, size_t i, const RayD &ray, bool any_hit, bool traversal_only) {
+        i %= Lanes;
+        OriginPoint *o = m_owner[i] == walk.serial() ? &m_at[i] : nullptr;
+        Hit h = walk.intersect(ray, any_hit, traversal_only, o);
+        if (!any_hit && h.valid()) {
+            m_owner[i] = walk.serial();
+            walk.remember(ray, h, m_at[i]);
+        }
+        return h;
+    }
+
+private:
+    uint64_t m_owner[Lanes] = {};
+    OriginPoint m_at[Lanes];
 };
 
 } // namespace vecsurf

@@ -230,7 +230,7 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     o, d = random_rays(rays, lo, hi, rng)
     skip = 0.0
     if spawned:
-        o, d, uv0, _ = spawn_from_hits(scene, o, d, rng)
+        o, d, uv0, _, spawned_hits = spawn_from_hits(scene, o, d, rng, traced=True)
         rays = res.rays = len(o)
         skip = SPAWN_SKIP * diag
     len_d = np.linalg.norm(d.astype(np.float64), axis=1)
@@ -265,13 +265,18 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
     cos = np.abs(np.sum(dd * N, axis=1))
     firm = good & (cos >= COS_FIRM)
-    si2 = scene.ray_intersect(mi_rays(o, d))
-    dr.eval(si2.t, si2.p, si2.uv, si2.prim_index)
-    sv, st = np.array(si2.is_valid()), np.array(si2.t, np.float64)
+    if spawned:
+        sv, st, sp, suv, prim = spawned_hits
+    else:
+        si2 = scene.ray_intersect(mi_rays(o, d))
+        dr.eval(si2.t, si2.p, si2.uv, si2.prim_index)
+        sv, st = np.array(si2.is_valid()), np.array(si2.t, np.float64)
+        sp = np.stack([np.array(si2.p[i], np.float64) for i in range(3)], 1)
+        suv = np.stack([np.array(si2.uv[i], np.float64) for i in range(2)], axis=1)
+        prim = np.array(si2.prim_index)
     acne = np.zeros_like(sv)
     if spawned:
         firm &= ~(sv & (st * len_d < skip))
-        suv = np.stack([np.array(si2.uv[i], np.float64) for i in range(2)], axis=1)
         acne = sv & (st * len_d < ACNE * diag) & _at(suv, uv0)
     miss = firm & ~sv
     far = firm & sv & (st > tt + FAR_TOL * diag)
@@ -280,10 +285,9 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     res.holes = res.misses + res.farther + res.acne
     # every hit of the shape on its patch: (prim_index, uv) name the patch and
     # its (u, v) as the figure encodes them; Gauss-Newton from there to F
-    sp = np.stack([np.array(si2.p[i], np.float64) for i in range(3)], 1)
-    k = np.array(si2.prim_index).astype(np.int64)
-    su = np.array(si2.uv[0], np.float64) * len(ps.patches) - k
-    svv = np.array(si2.uv[1], np.float64)
+    k = prim.astype(np.int64)
+    su = suv[:, 0] * len(ps.patches) - k
+    svv = suv[:, 1]
     dist = np.zeros(rays)
     for kk in np.unique(k[sv]):
         sel = sv & (k == kk)
@@ -304,10 +308,13 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     return res
 
 
-def spawn_from_hits(scene, o, d, rng):
+def spawn_from_hits(scene, o, d, rng, traced=False):
     """Rays spawned from the hits of (o, d) on `scene` (Mitsuba's spawn_ray):
     their origins and directions (float32), the hits' uv and the side each
-    leaves to (+1: the normal's), for the rays that hit."""
+    leaves to (+1: the normal's), for the rays that hit. With `traced`, also
+    what the spawned rays hit, (valid, t, p, uv, prim_index), traced in the
+    same kernel as the first hits, as a frame traces a path (each packet
+    lane's spawned ray meets the hit it starts from: OriginLanes)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -324,11 +331,20 @@ def spawn_from_hits(scene, o, d, rng):
     sign = rng.choice([-1.0, 1.0], k)
     w = np.cos(elevation)[:, None] * side + (sign * np.sin(elevation))[:, None] * n
     ray = si.spawn_ray(mi.Vector3f(*[mi.Float(w[:, i].astype(np.float32)) for i in range(3)]))
-    dr.eval(ray.o, ray.d, si.uv)
-    o2 = np.stack([np.array(ray.o[i]) for i in range(3)], axis=1).astype(np.float32)
-    d2 = np.stack([np.array(ray.d[i]) for i in range(3)], axis=1).astype(np.float32)
-    uv = np.stack([np.array(si.uv[i], np.float64) for i in range(2)], axis=1)
-    return o2[keep], d2[keep], uv[keep], sign[keep]
+    if traced:
+        si2 = scene.ray_intersect(ray)
+        dr.eval(ray.o, ray.d, si.uv, si2.t, si2.p, si2.uv, si2.prim_index)
+    else:
+        dr.eval(ray.o, ray.d, si.uv)
+    vec = lambda x, k: np.stack([np.array(x[i], dtype=np.float64) for i in range(k)], axis=1)  # noqa: E731
+    o2, d2 = vec(ray.o, 3).astype(np.float32), vec(ray.d, 3).astype(np.float32)
+    uv = vec(si.uv, 2)
+    out = (o2[keep], d2[keep], uv[keep], sign[keep])
+    if not traced:
+        return out
+    hits = (np.array(si2.is_valid())[keep], np.array(si2.t, np.float64)[keep], vec(si2.p, 3)[keep],
+            vec(si2.uv, 2)[keep], np.array(si2.prim_index)[keep])
+    return out + (hits,)
 
 
 def _at(uv, uv0, tol=1e-3):
@@ -360,7 +376,7 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
     o, d = random_rays(rays, lo, hi, rng)
     skip = 0.0
     if spawned:
-        o, d, uv0, _ = spawn_from_hits(scene, o, d, rng)
+        o, d, uv0, _, spawned_hits = spawn_from_hits(scene, o, d, rng, traced=True)
         res.rays = len(o)
         skip = SPAWN_SKIP * diag
     len_d = np.linalg.norm(d.astype(np.float64), axis=1)  # (t is in units of d)
@@ -374,7 +390,10 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
     dd = d.astype(np.float64)
     cos = np.abs(np.sum(dd * tn, axis=1))
     firm = truth_hit & th & (cos >= COS_FIRM)
-    sv, st, _, sp, suv = trace(scene, o, d)
+    if spawned:
+        sv, st, sp, suv, _ = spawned_hits
+    else:
+        sv, st, _, sp, suv = trace(scene, o, d)
     if spawned:
         # a crossing the truth did not look at (nearer than the skip) answers for itself
         firm &= ~(sv & (st * len_d < skip))
