@@ -295,8 +295,10 @@ private:
         // stretch in the same grown by the margin
         double ta = 0.0, tb = ray.maxt;
         clip_box(ray, pr.inv_d, box, ta, tb);
-        double pa = ta, pb = tb;
-        clip_box(ray, pr.inv_d, pc.aabb, pa, pb);
+        // Where along the ray the piece's box lies (every root of it is there)
+        Range box_t{ 0.0, ray.maxt };
+        clip_box(ray, pr.inv_d, pc.aabb, box_t.lo, box_t.hi);
+        double pa = std::max(ta, box_t.lo), pb = std::min(tb, box_t.hi);
         if (!(pa <= pb) || !clip_slab(ray, pc, pa, pb)) return h;
         pa = ta;
         pb = tb;
@@ -304,14 +306,6 @@ private:
         clip_slab(ray, pc, pa, pb, m_tree.margin);
         VECSURF_COUNT(pieces);
 
-        /* Newton first: most rays that reach a piece meet it where it keeps
-           to one side of its tangent plane, which proves the root found the
-           piece's nearest (or that a ray leaving it has none) at no cost */
-        // Where along the ray the piece's box lies (every root of it is there)
-        Range box_t{ 0.0, ray.maxt };
-        clip_box(ray, pr.inv_d, pc.aabb, box_t.lo, box_t.hi);
-        box_t.lo -= pr.separation;
-        box_t.hi += pr.separation;
         if (defer && pa <= pr.origin_zone && pc.one_sided && Model::into_bend(pr, pc)) {
             /* A shadow ray spawned from a convex piece into the side it
                bends to (a ray into a sphere): no plane at its origin proves
@@ -321,6 +315,12 @@ private:
             h.deferred = true;
             return h;
         }
+
+        /* Newton first: most rays that reach a piece meet it where it keeps
+           to one side of its tangent plane, which proves the root found the
+           piece's nearest (or that a ray leaving it has none) at no cost */
+        box_t.lo -= pr.separation;
+        box_t.hi += pr.separation;
         Outcome at;  // F at the origin of a ray spawned from the piece
         if (pa <= pr.origin_zone && (pc.one_sided || pc.cap != NoCap)) {
             /* A ray that starts at the piece (spawned from it): the tangent
