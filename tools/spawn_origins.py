@@ -22,9 +22,12 @@ def main() -> int:
     from vecsurf.truth import SPHERE, TORUS
 
     vecsurf.register()
+    fit = {"to_world": mi.ScalarTransform4f().translate([0, 0, -0.6]) @ mi.ScalarTransform4f().scale(0.4)}
+    teapot = {"type": "vectorsurface", "filename": vecsurf.teapot_path(), **fit}
     print("| scene | spawn_origins (s) | off (s) | ratio (median of turns) |\n|---|---|---|---|")
     for name, make in (("sphere", lambda on: scene_with(dict(SPHERE, spawn_origins=on), args.res, args.spp)),
                        ("torus", lambda on: scene_with(dict(TORUS, spawn_origins=on), args.res, args.spp)),
+                       ("teapot", lambda on: scene_with(dict(teapot, spawn_origins=on), args.res, args.spp)),
                        ("16 tori", lambda on: scene_with(None, args.res, args.spp, origin=(0, -12, 8), floor=10.0,
                                                          shapes=tori(16, dict(TORUS, spawn_origins=on))))):
         a, b, r = time_alternating(make(True), make(False), args.repeats)
