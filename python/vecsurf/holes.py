@@ -267,6 +267,8 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
     firm = good & (cos >= COS_FIRM)
     if spawned:
         sv, st, sp, suv, prim = spawned_hits
+        firm &= ~(sv & (st * len_d < skip))
+        acne = sv & (st * len_d < ACNE * diag) & _at(suv, uv0)
     else:
         si2 = scene.ray_intersect(mi_rays(o, d))
         dr.eval(si2.t, si2.p, si2.uv, si2.prim_index)
@@ -274,10 +276,7 @@ def hunt_patches(name: str, path: str, rays: int = 30_000, mesh_res: int = 300, 
         sp = np.stack([np.array(si2.p[i], np.float64) for i in range(3)], 1)
         suv = np.stack([np.array(si2.uv[i], np.float64) for i in range(2)], axis=1)
         prim = np.array(si2.prim_index)
-    acne = np.zeros_like(sv)
-    if spawned:
-        firm &= ~(sv & (st * len_d < skip))
-        acne = sv & (st * len_d < ACNE * diag) & _at(suv, uv0)
+        acne = np.zeros_like(sv)
     miss = firm & ~sv
     far = firm & sv & (st > tt + FAR_TOL * diag)
     res.firm, res.misses, res.farther = int(firm.sum()), int(miss.sum()), int(far.sum())
@@ -392,11 +391,10 @@ def hunt(name: str, shape: dict, rays: int = 30_000, mesh_res: int = 1000, seed:
     firm = truth_hit & th & (cos >= COS_FIRM)
     if spawned:
         sv, st, sp, suv, _ = spawned_hits
-    else:
-        sv, st, _, sp, suv = trace(scene, o, d)
-    if spawned:
         # a crossing the truth did not look at (nearer than the skip) answers for itself
         firm &= ~(sv & (st * len_d < skip))
+    else:
+        sv, st, _, sp, suv = trace(scene, o, d)
     miss = firm & ~sv
     far = firm & sv & (st > tt + FAR_TOL * diag)
     acne = sv & (st * len_d < ACNE * diag) & _at(suv, uv0) if spawned else np.zeros_like(sv)
