@@ -32,7 +32,7 @@ namespace vecsurf {
 #if defined(VECSURF_COUNTERS)
 struct Counters {
     uint64_t domains = 0, pieces = 0, newton = 0, evals = 0, hits = 0, fails = 0, packets = 0,
-             lanes = 0, beyond = 0, outside = 0, nodes = 0,  ///< packets: calls, lanes: rays
+             lanes = 0, beyond = 0, outside = 0, nodes = 0, leaves = 0,  ///< packets: calls, lanes: rays; the walk's
              excluded = 0, searches = 0, boxes = 0, tiny = 0, overflow = 0, stackfull = 0,
              search_regular = 0, search_unknown_hit = 0,
              whole_unique = 0, whole_at_most_one = 0, whole_unknown = 0,
@@ -42,6 +42,7 @@ struct Counters {
              graze_miss = 0, graze_far = 0, graze_other = 0,  ///< tried there: Newton found no root, the farther, another
              closest_evals = 0,  ///< evaluations of closest_point
              cap_passed = 0, cap_skipped = 0,  ///< convex caps a ray passed; pieces not visited for it
+             cap_nearest = 0,  ///< roots proved nearest by their cap's tangent plane
              deferred_into = 0,  ///< shadow rays' origin pieces left for later: the ray goes into their bend
              origin_known = 0;   ///< origins' tangent planes at the hit the ray was spawned from
 };
@@ -405,7 +406,7 @@ private:
         }
         Outcome st = newton(pr, pc, model.seed(ray, pc, 0.5 * (pa + pb)), box, h, 2.0);
         if (any_hit && st.hit) return h;  // a root: the shadow ray is blocked, nearest or not
-        if (nearest_by_tangent_plane(pr, pc, st, h, box_t)) return h;
+        if (nearest_on_cap(pr, pc, st, h) || nearest_by_tangent_plane(pr, pc, st, h, box_t)) return h;
         if (pc.one_sided && st.evaluated && !in_rect(pc, st.last_u, st.last_v)) {
             /* Newton left the rectangle (to a root elsewhere, or past it):
                the planes at the rectangle's point nearest to where it went
@@ -671,6 +672,36 @@ private:
             return true;
         }
         return false;
+    }
+
+    /// Newton's root st is the nearest of the piece's convex cap, hence of the
+    /// piece (which the cap holds), when the ray crosses the tangent plane at
+    /// st there, from the cap's free side (convex_caps.h) before it (less the
+    /// roots' separation) to the bend's after it: a few dot products instead
+    /// of the rectangle's bound. (A ray grazing the cap, for which Newton may
+    /// take a near pass for a root, stays on one side and is not settled here.)
+    bool nearest_on_cap(const PreparedRay &pr, const Piece &pc, const Outcome &st, Hit &h) const {
+        const RayD &ray = pr.ray;
+        if (pc.cap == NoCap || !st.root || !st.evaluated || !in_rect(pc, st.last_u, st.last_v) ||
+            !(st.t >= pr.origin_zone && st.t <= ray.maxt))
+            return false;
+        const ConvexCap &cap = m_tree.caps[pc.cap];
+        const Vec3 n = cross(st.last.fu, st.last.fv), w = ray.o - st.last.p;
+        const double margin = (double) cap.excess + 1e-12 * m_tree.scale * norm(n);
+        auto height = [&](double t) { return dot(n, w + ray.d * t); };  // above the plane, along n
+        const double after = height(st.t + pr.separation);
+        // The free side: above the planes where the cap keeps below them (bend -1)
+        const double side = cap.bend < 0 ? 1.0 : cap.bend > 0 ? -1.0 : (after < 0.0 ? 1.0 : -1.0);
+        if (!(side * after < -margin)) return false;
+        double t0 = 0.0, t1 = st.t - pr.separation;
+        clip_box(ray, pr.inv_d, Box(cap.box), t0, t1);
+        // (the ray outside the cap's box before st: nothing of it there)
+        if (t0 <= t1 && !(side * height(t0) > margin && side * height(t1) > margin)) return false;
+        VECSURF_COUNT(cap_nearest);
+        if (!st.hit) h.set(st.t, st.u, st.v, m_s[pc.surface]);
+        h.single = true;
+        h.settled = false;
+        return true;
     }
 
     /// The hit the ray was spawned from, as `at`, if it lies on the piece's

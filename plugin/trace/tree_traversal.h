@@ -23,7 +23,6 @@
 
 #include <atomic>
 #include <immintrin.h>
-#include <optional>
 
 namespace vecsurf {
 
@@ -61,9 +60,17 @@ public:
         Hit best;
         VECSURF_COUNT(lanes);
         Walk walk(*this, ray);
+        int32_t leaf = walk.next_leaf();
+        if (leaf < 0) return best;  // most rays that enter the bounds reach no leaf
+        if (traversal_only) {
+            while (walk.next_leaf() >= 0) { }
+            return best;
+        }
         if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
             origin = nullptr;
-        std::optional<DomainIteration::PreparedRay> pr;  // when a leaf is reached
+        // (made here, once a leaf is reached: nothing of it is built for the rest)
+        DomainIteration::PreparedRay pr = m_iteration.prepare(ray);
+        pr.origin = origin;
         // Pieces the ray crosses at most once where that crossing is known (a
         // piece lies in several domains): nothing nearer there
         uint32_t best_piece = (uint32_t) -1;
@@ -76,13 +83,9 @@ public:
         int n_deferred = 0;
         auto visit = [&](int32_t leaf, bool defer) {
             const LeafPiece &lp = m_leaves[(size_t) leaf];
-            if (!pr) {
-                pr.emplace(m_iteration.prepare(ray));
-                pr->origin = origin;
-            }
-            pr->ray.maxt = std::min(ray.maxt, best.t);
+            pr.ray.maxt = std::min(ray.maxt, best.t);
             Box box = m_tree.domains[lp.domain].box.expanded(m_tree.margin);
-            Hit h = m_iteration.intersect_piece(*pr, m_tree.pieces[lp.piece], box, any_hit, defer);
+            Hit h = m_iteration.intersect_piece(pr, m_tree.pieces[lp.piece], box, any_hit, defer);
             if (h.deferred) {
                 deferred[n_deferred++] = leaf;
                 return false;
@@ -97,18 +100,17 @@ public:
             }
             return false;
         };
-        for (int32_t leaf; (leaf = walk.next_leaf()) >= 0;) {
-            if (traversal_only) continue;
+        for (; leaf >= 0; leaf = walk.next_leaf()) {
             const LeafPiece &lp = m_leaves[(size_t) leaf];
             if ((lp.piece == best_piece && best.single) || settled.has(lp.piece)) continue;
-            if (pr && pr->caps.has(lp.cap)) {
+            if (pr.caps.has(lp.cap)) {
                 VECSURF_COUNT(cap_skipped);
                 continue;  // a convex cap the ray passes
             }
             if (visit(leaf, any_hit && n_deferred < Deferred)) return best;
         }
         for (int k = 0; k < n_deferred; ++k)
-            if (!settled.has(m_leaves[(size_t) deferred[k]].piece) && !pr->caps.has(m_leaves[(size_t) deferred[k]].cap) &&
+            if (!settled.has(m_leaves[(size_t) deferred[k]].piece) && !pr.caps.has(m_leaves[(size_t) deferred[k]].cap) &&
                 visit(deferred[k], false))
                 break;
         return best;
@@ -235,7 +237,10 @@ private:
                         m_stack[k] = it;
                     }
                 }
-                if (item.ref < 0) return -1 - item.ref;
+                if (item.ref < 0) {
+                    VECSURF_COUNT(leaves);
+                    return -1 - item.ref;
+                }
             }
             return -1;
         }
