@@ -20,6 +20,13 @@ python_path(NB_INC "import nanobind; print(nanobind.include_dir())")
 python_path(NB_DIR "import nanobind, os; print(os.path.dirname(nanobind.__file__))")
 
 # One module per plugin; Mitsuba's plugin manager finds plugins/<name>.so
+# GCC's Haswell tuning clears and copies the iteration's small structs (an
+# Outcome, 128 bytes) with rep stos / rep movs, slow to start on AMD's cores:
+# vector stores instead, up to 1 KiB (docs/performance.md)
+set(VECSURF_CXX_OPTIONS -O3 -march=haswell -fno-strict-aliasing -fno-math-errno
+    -mmemset-strategy=vector_loop:1024:noalign,libcall:-1:noalign
+    -mmemcpy-strategy=vector_loop:1024:noalign,libcall:-1:noalign)
+
 function(vecsurf_plugin name)
   add_library(${name} MODULE plugin/${name}.cpp)
   set_target_properties(${name} PROPERTIES
@@ -37,7 +44,7 @@ function(vecsurf_plugin name)
     "${NB_DIR}/ext/robin_map/include"
     # after the wheel's headers: supplies one header the wheel leaves out
     "${CMAKE_CURRENT_SOURCE_DIR}/plugin/compat")
-  target_compile_options(${name} PRIVATE -O3 -march=haswell -fno-strict-aliasing -fno-math-errno)
+  target_compile_options(${name} PRIVATE ${VECSURF_CXX_OPTIONS})
   target_compile_definitions(${name} PRIVATE
     MI_ENABLE_LLVM=1 MI_ENABLE_CUDA=1 MI_ENABLE_EMBREE=1 MI_ENABLE_AUTODIFF=1
     LITTLE_ENDIAN NDEBUG)
@@ -57,7 +64,7 @@ if(VECSURF_REPLAY)
   add_executable(vecsurf_replay tools/replay.cpp)
   set_target_properties(vecsurf_replay PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
   target_include_directories(vecsurf_replay PRIVATE plugin "${DR_DIR}/include")
-  target_compile_options(vecsurf_replay PRIVATE -O3 -march=haswell -fno-strict-aliasing -fno-math-errno)
+  target_compile_options(vecsurf_replay PRIVATE ${VECSURF_CXX_OPTIONS})
   target_link_libraries(vecsurf_replay PRIVATE Threads::Threads ${CMAKE_DL_LIBS})
   target_compile_definitions(vecsurf_replay PRIVATE VECSURF_SEED_LOG)
   if(VECSURF_REPLAY_COUNTERS)
