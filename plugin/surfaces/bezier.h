@@ -21,6 +21,9 @@
 #pragma once
 
 #include <cmath>
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 #include <fstream>
 #include <sstream>
 #include <stdexcept>
@@ -127,6 +130,52 @@ void evaluate_bezier(int deg_u, int deg_v, const Control &P, const T &u, const T
         evaluate_bezier_n<Order, 3, 3, Dim>(deg_u, deg_v, P, u, v, out);
     else
         evaluate_bezier_n<Order, 0, 0, Dim>(deg_u, deg_v, P, u, v, out);
+}
+
+/// F, F_u, F_v of a polynomial bicubic patch in world space, x, y, z in
+/// one vector (the loop above runs scalar: a quarter of the teapot's replay
+/// instructions were evaluations). P holds the 16 points (3 doubles each,
+/// as BezierPatch::control), M the 3 x 4 placement; out: F, F_u, F_v.
+/// Returns false where the build has no AVX2 (the caller takes the loop).
+inline bool evaluate_bicubic_world(const double *P, const double M[3][4], double u, double v,
+                                   double out[3][3]) {
+#if defined(__AVX2__) && defined(__FMA__)
+    const double su = 1.0 - u, sv = 1.0 - v;
+    const double bu[4] = { su * su * su, 3.0 * su * su * u, 3.0 * su * u * u, u * u * u },
+                 du[4] = { -3.0 * su * su, 3.0 * su * (su - 2.0 * u), 3.0 * u * (2.0 * su - u), 3.0 * u * u },
+                 bv[4] = { sv * sv * sv, 3.0 * sv * sv * v, 3.0 * sv * v * v, v * v * v },
+                 dv[4] = { -3.0 * sv * sv, 3.0 * sv * (sv - 2.0 * v), 3.0 * v * (2.0 * sv - v), 3.0 * v * v };
+    const __m256i xyz = _mm256_setr_epi64x(-1, -1, -1, 0);  // the fourth lane is never read
+    __m256d f = _mm256_setzero_pd(), fu = f, fv = f;
+    for (int i = 0; i < 4; ++i) {
+        __m256d r = _mm256_setzero_pd(), rv = r;  // row i contracted along v
+        for (int j = 0; j < 4; ++j) {
+            __m256d p = _mm256_maskload_pd(P + 3 * (4 * i + j), xyz);
+            r = _mm256_fmadd_pd(_mm256_set1_pd(bv[j]), p, r);
+            rv = _mm256_fmadd_pd(_mm256_set1_pd(dv[j]), p, rv);
+        }
+        f = _mm256_fmadd_pd(_mm256_set1_pd(bu[i]), r, f);
+        fu = _mm256_fmadd_pd(_mm256_set1_pd(du[i]), r, fu);
+        fv = _mm256_fmadd_pd(_mm256_set1_pd(bu[i]), rv, fv);
+    }
+    // Placement: column c of M times coordinate c, for the three vectors
+    const __m256d c0 = _mm256_setr_pd(M[0][0], M[1][0], M[2][0], 0.0),
+                  c1 = _mm256_setr_pd(M[0][1], M[1][1], M[2][1], 0.0),
+                  c2 = _mm256_setr_pd(M[0][2], M[1][2], M[2][2], 0.0),
+                  t = _mm256_setr_pd(M[0][3], M[1][3], M[2][3], 0.0);
+    auto place = [&](__m256d a, __m256d base) {
+        base = _mm256_fmadd_pd(c0, _mm256_permute4x64_pd(a, 0x00), base);
+        base = _mm256_fmadd_pd(c1, _mm256_permute4x64_pd(a, 0x55), base);
+        return _mm256_fmadd_pd(c2, _mm256_permute4x64_pd(a, 0xAA), base);
+    };
+    _mm256_maskstore_pd(out[0], xyz, place(f, t));
+    _mm256_maskstore_pd(out[1], xyz, place(fu, _mm256_setzero_pd()));
+    _mm256_maskstore_pd(out[2], xyz, place(fv, _mm256_setzero_pd()));
+    return true;
+#else
+    (void) P; (void) M; (void) u; (void) v; (void) out;
+    return false;
+#endif
 }
 
 /// F = N / W and its derivatives from the homogeneous sums h = (N, W) (the

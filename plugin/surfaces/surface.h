@@ -206,6 +206,7 @@ struct Surface {
     /// World-space F, F_u, F_v at (u, v).
     SurfacePoint eval(double u, double v) const {
         if (program.native) return eval_native(u, v);
+        if (bicubic()) return eval_bicubic(u, v);
         using J = ScalarJet;
         J out[3];
         if (program.size() <= StackRegisters) {
@@ -220,6 +221,24 @@ struct Surface {
         return to_world_point(out);
     }
     static constexpr size_t StackRegisters = 48;
+
+    /// A polynomial bicubic patch, evaluated in vector lanes (bezier.h)?
+    bool bicubic() const {
+#if defined(__AVX2__) && defined(__FMA__)
+        return is_patch && patch.deg_u == 3 && patch.deg_v == 3 && !patch.rational;
+#else
+        return false;
+#endif
+    }
+    SurfacePoint eval_bicubic(double u, double v) const {
+        double out[3][3];
+        evaluate_bicubic_world(patch.control.data(), to_world, u, v, out);
+        SurfacePoint s;
+        s.p = Vec3(out[0][0], out[0][1], out[0][2]);
+        s.fu = Vec3(out[1][0], out[1][1], out[1][2]);
+        s.fv = Vec3(out[2][0], out[2][1], out[2][2]);
+        return s;
+    }
 
     /// The same through the compiled formula (compiled_formula.h).
     SurfacePoint eval_native(double u, double v) const {
@@ -536,7 +555,9 @@ struct Surface {
         return to_world_point(out);
     }
 
-    /// The same, with registers supplied by the caller.
+    /// The same, with registers supplied by the caller (the samples' path:
+    /// a patch by the loop, so that the tree does not change with the
+    /// last bits of its evaluation).
     SurfacePoint eval(double u, double v, ScalarJet *regs) const {
         if (program.native) return eval_native(u, v);
         ScalarJet out[3];
