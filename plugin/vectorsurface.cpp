@@ -992,6 +992,7 @@ public:
             << "  tree_memory = " << s.memory_bytes + m_shared->traversal->memory_bytes()
             << " bytes (walk " << m_shared->traversal->memory_bytes() << ")," << std::endl
             << "  tree_shared_by = " << m_shared.use_count() << "," << std::endl
+            << "  inside_proof = " << inside_proof_string() << "," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
             << "  area_sampling = "
             << (!this->is_emitter() ? std::string("none (not an emitter)")
@@ -1031,6 +1032,16 @@ public:
 private:
     /// The source of gamma and min_distance, and the figure's world bounds (what
     /// the package's loader measures viewing distances to).
+    /// What the parity proof of shadow rays from inside covers (inside_proof.h).
+    std::string inside_proof_string() const {
+        const vecsurf::InsideProof &ip = m_shared->traversal->inside_proof();
+        if (!ip.active()) return "none (not one closed untrimmed surface, or no cell proved)";
+        std::ostringstream o;
+        o << ip.proved_cells() << " of " << vecsurf::InsideProof::Cells * vecsurf::InsideProof::Cells
+          << " parameter cells (" << ip.build_seconds() << " s)";
+        return o.str();
+    }
+
     std::string accuracy_string() const {
         std::ostringstream oss;
         if (!m_accuracy_source.empty())

@@ -44,7 +44,8 @@ struct Counters {
              cap_passed = 0, cap_skipped = 0,  ///< convex caps a ray passed; pieces not visited for it
              cap_nearest = 0,  ///< roots proved nearest by their cap's tangent plane
              deferred_into = 0,  ///< shadow rays' origin pieces left for later: the ray goes into their bend
-             origin_known = 0;   ///< origins' tangent planes at the hit the ray was spawned from
+             origin_known = 0,   ///< origins' tangent planes at the hit the ray was spawned from
+             inside_proved = 0;  ///< shadow rays blocked by parity from inside a closed surface
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -199,6 +200,8 @@ public:
     static constexpr int MaxNewtonSteps = 12;
 
     DomainIteration(const std::vector<Surface> &s, const Tree &tree) : m_s(s), m_tree(tree) { }
+
+    const std::vector<Surface> &surfaces() const { return m_s; }
 
     /// The convex caps (convex_caps.h) a ray is known to pass: the last two.
     struct PassedCaps {

@@ -18,6 +18,7 @@
 #pragma once
 
 #include "trace/domain_iteration.h"
+#include "trace/inside_proof.h"
 
 #include <drjit/packet.h>
 
@@ -45,7 +46,12 @@ public:
     TreeTraversal(const Tree &tree, const DomainIteration &iteration)
         : m_tree(tree), m_iteration(iteration), m_serial(++serials()) {
         build();
+        m_inside.build(iteration.surfaces(), tree.scale, 0,
+                       [this](const RayD &r) { return intersect(r, false); });
     }
+
+    /// The parity proof of shadow rays that start inside a closed surface.
+    const InsideProof &inside_proof() const { return m_inside; }
 
     /// Unique to this walk over the process's life (OriginLanes' owner).
     uint64_t serial() const { return m_serial; }
@@ -68,6 +74,16 @@ public:
         }
         if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
             origin = nullptr;
+        if (any_hit && origin && m_inside.blocks(ray, *origin)) {
+            /* A shadow ray from inside a closed surface to outside its
+               bounds: blocked, where it does not matter (inside_proof.h) */
+            VECSURF_COUNT(inside_proved);
+            best.t = 0.5 * std::min(ray.maxt, m_tree.scale);
+            best.u = best.u_unwrapped = origin->u;
+            best.v = best.v_unwrapped = origin->v;
+            best.domain = m_leaves[(size_t) leaf].domain;
+            return best;
+        }
         // (made here, once a leaf is reached: nothing of it is built for the rest)
         DomainIteration::PreparedRay pr = m_iteration.prepare(ray);
         pr.origin = origin;
@@ -158,7 +174,7 @@ public:
     const std::vector<LeafPiece> &leaves() const { return m_leaves; }
     int32_t root() const { return m_root; }
     uint64_t memory_bytes() const {
-        return m_nodes.size() * sizeof(WideNode) + m_leaves.size() * sizeof(LeafPiece);
+        return m_nodes.size() * sizeof(WideNode) + m_leaves.size() * sizeof(LeafPiece) + m_inside.memory_bytes();
     }
 
 private:
@@ -394,6 +410,7 @@ private:
     std::vector<LeafPiece> m_leaves;
     int32_t m_root = Empty;
     Box m_bounds;
+    InsideProof m_inside;
 };
 
 /**
