@@ -200,7 +200,9 @@ pole, a patch edge collapsed to one point) the normal is taken a hair inside the
 parameter rectangle: the limit normal, never NaN. The shape is one primitive of the
 scene's Embree BVH: a ray that enters its box walks the classification tree's octree
 front to back (``tree_traversal.h``) and runs the per-domain iteration in the leaves it
-meets, until no box begins before the nearest root found. Direct calls
+meets, until no box begins before the nearest root found; a shadow ray spawned into a
+closed surface (one untrimmed surface whose parameters wrap or collapse) is blocked by
+parity without a walk (``inside_proof.h``). Direct calls
 (``shape.ray_intersect(ray)``, ``ray_test``, ``ray_intersect_preliminary``) walk the
 same tree in every variant and return the scene's hit. The ``cuda_*`` variants cannot
 trace it (see below). ``bbox()`` is the surface's own bounds (each coordinate's
