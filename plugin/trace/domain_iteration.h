@@ -203,6 +203,11 @@ public:
 
     const std::vector<Surface> &surfaces() const { return m_s; }
 
+    /// F, F_u and F_v are numbers at e.
+    static bool finite(const SurfacePoint &e) {
+        return std::isfinite(e.p.x + e.p.y + e.p.z + e.fu.x + e.fu.y + e.fu.z + e.fv.x + e.fv.y + e.fv.z);
+    }
+
     /// The convex caps (convex_caps.h) a ray is known to pass: the last two.
     struct PassedCaps {
         uint32_t cap[2] = { NoCap, NoCap };
@@ -754,11 +759,6 @@ private:
         VECSURF_COUNT(cap_passed);
         pr.caps.add(pc.cap);
         return true;
-    }
-
-    /// F, F_u and F_v are numbers at e.
-    static bool finite(const SurfacePoint &e) {
-        return std::isfinite(e.p.x + e.p.y + e.p.z + e.fu.x + e.fu.y + e.fu.z + e.fv.x + e.fv.y + e.fv.z);
     }
 
     /// The ray runs within 20 degrees of the plane of the piece's mean

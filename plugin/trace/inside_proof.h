@@ -140,7 +140,7 @@ public:
         if (!(u >= cu(i) && u <= cu(i + 1) && v >= cv(j) && v <= cv(j + 1))) return false;
         if (!o.evaluated) {
             o.at = S.eval(o.u, o.v);
-            o.evaluated = numbers(o.at);
+            o.evaluated = DomainIteration::finite(o.at);
             if (!o.evaluated) return false;
         }
         const Vec3 w = ray.o - o.at.p, a = c.axis();
@@ -154,9 +154,6 @@ public:
     }
 
 private:
-    static bool numbers(const SurfacePoint &e) {
-        return std::isfinite(e.p.x + e.p.y + e.p.z + e.fu.x + e.fu.y + e.fu.z + e.fv.x + e.fv.y + e.fv.z);
-    }
     double cu(int i) const { return m_s->u_min + i * m_du; }
     double cv(int j) const { return m_s->v_min + j * m_dv; }
 
@@ -193,7 +190,7 @@ private:
         const SurfacePoint pc = S.eval(uc, vc);
         Vec3 n = cross(pc.fu, pc.fv);
         const double ln = norm(n);
-        if (!(ln > 0) || !numbers(pc)) return none;
+        if (!(ln > 0) || !DomainIteration::finite(pc)) return none;
         Cell c;
         for (int k = 0; k < 3; ++k) c.a[k] = (float) (n[k] / ln);
         const Vec3 a = c.axis();  // (the axis the run-time test reads)
