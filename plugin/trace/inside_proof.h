@@ -64,7 +64,6 @@ public:
     bool active() const { return !m_cells.empty(); }
     uint64_t memory_bytes() const { return m_cells.size() * sizeof(Cell); }
     double build_seconds() const { return m_seconds; }
-    double reach() const { return m_reach; }
     size_t proved_cells() const {
         size_t n = 0;
         for (const Cell &c : m_cells) n += c.slope >= 0;
