@@ -172,6 +172,15 @@ where it cannot decide), so that the hit is the nearest root on any C^1 surface
      benchmarks and tests: every spawned ray finds its origin's point itself.
      The answers are the same. (Default: |true|)
 
+ * - support_proof
+   - |bool|
+   - A ray that starts on a part of the surface the whole figure keeps to one side
+     of the tangent plane of, and leaves on the other side (a silhouette ray of the
+     projective integrators, a bounce off a convex part), is answered by that plane
+     without a walk (``support_proof.h``; ``str(shape)`` says which cells it covers).
+     |false| for tests and benchmarks: the walk answers every ray. The answers are
+     the same. (Default: |true|)
+
  * - to_world
    - |transform|
    - Object to world transformation: any affine map, non-uniform scales and shears
@@ -312,6 +321,7 @@ public:
         m_options.compute_all = props.get<bool>("compute_all", false);
         m_traversal_only = props.get<bool>("traversal_only", false);
         m_spawn_origins = props.get<bool>("spawn_origins", true);
+        m_support_proof = props.get<bool>("support_proof", true);
         std::string emitter_sampling = props.get<std::string>("emitter_sampling", "solid_angle");
         if (emitter_sampling != "solid_angle" && emitter_sampling != "area")
             Throw("vectorsurface: parameter 'emitter_sampling' is \"%s\": give \"solid_angle\" "
@@ -783,8 +793,8 @@ public:
         vecsurf::RayD r = ray;
         r.o = r.o - m_offset;  // into the tree's frame
         const vecsurf::TreeTraversal &walk = *m_shared->traversal;
-        vecsurf::Hit h = lanes ? lanes->intersect(walk, i, r, any_hit, m_traversal_only)
-                               : walk.intersect(r, any_hit, m_traversal_only);
+        vecsurf::Hit h = lanes ? lanes->intersect(walk, i, r, any_hit, m_traversal_only, m_support_proof)
+                               : walk.intersect(r, any_hit, m_traversal_only, nullptr, m_support_proof);
         if (!h.valid()) return false;
         uint32_t surface = tree().domains[h.domain].surface;
         const vecsurf::Surface &S = m_figure.surfaces[surface];
@@ -995,6 +1005,7 @@ public:
             << " bytes (walk " << m_shared->traversal->memory_bytes() << ")," << std::endl
             << "  tree_shared_by = " << m_shared.use_count() << "," << std::endl
             << "  inside_proof = " << inside_proof_string() << "," << std::endl
+            << "  support_proof = " << support_proof_string() << "," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
             << "  area_sampling = "
             << (!this->is_emitter() ? std::string("none (not an emitter)")
@@ -1041,6 +1052,15 @@ private:
         std::ostringstream o;
         o << ip.proved_cells() << " of " << vecsurf::InsideProof::Cells * vecsurf::InsideProof::Cells
           << " parameter cells (" << ip.build_seconds() << " s)";
+        return o.str();
+    }
+
+    /// What the supporting planes of rays leaving the hull cover (support_proof.h).
+    std::string support_proof_string() const {
+        const vecsurf::SupportProof &sp = m_shared->traversal->support_proof();
+        if (!sp.active()) return "none (no cell whose tangent planes the whole figure keeps to one side of)";
+        std::ostringstream o;
+        o << sp.proved_cells() << " of " << sp.cells() << " parameter cells (" << sp.build_seconds() << " s)";
         return o.str();
     }
 
@@ -1154,6 +1174,7 @@ private:
     typename FigureInteraction<Float, Spectrum>::Options m_options;
     bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)
     bool m_spawn_origins = true;    ///< lanes keep their last hit (OriginLanes)
+    bool m_support_proof = true;    ///< supporting planes answer rays leaving the hull
     std::string m_formula;          ///< how F is evaluated: compiled, or why interpreted
 
     MI_TRAVERSE_CB(Base)

@@ -63,8 +63,9 @@ SHAPES = dict({"ellipsoid": ellipsoid(), "inward": INWARD, "torus": TORUS, "spin
                "bump": star([(0.2, 3, 5, 0.0, 0.0)])}, **_random_shapes())
 
 
-def _proved_cells(shape) -> tuple[int, int]:
-    line = [s for s in str(shape).splitlines() if "inside_proof" in s][0]
+def _proved_cells(shape, proof: str = "inside_proof") -> tuple[int, int]:
+    """(proved, all) cells of a proof as str(shape) prints it."""
+    line = [s for s in str(shape).splitlines() if proof in s][0]
     if "none" in line:
         return 0, 1
     words = line.split("=")[1].split()

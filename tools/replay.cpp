@@ -418,6 +418,8 @@ int main(int argc, char **argv) {
            (unsigned long) T.memory_bytes(), repeats);
     printf("inside proof: %zu of %d cells proved\n", tr.inside_proof().proved_cells(),
            InsideProof::Cells * InsideProof::Cells);
+    printf("support proof: %zu of %zu cells proved (%.3f s)\n", tr.support_proof().proved_cells(),
+           tr.support_proof().cells(), tr.support_proof().build_seconds());
     // Time `replay` (median of the repeats) and print its line, and with
     // counters what the iteration did per ray
     auto measure = [&](const char *name, auto replay) {
@@ -443,10 +445,10 @@ int main(int argc, char **argv) {
                (c.plane_settled + c.plane_nearest) / N, c.grazing / N, c.departed / N, c.excluded / N,
                (c.whole_unique + c.whole_at_most_one) / N, c.whole_unknown / N);
         printf("    grazing tries: no root %.3f, the farther root %.3f, another %.3f; evaluations finding where a ray passes closest %.3f; "
-               "convex caps passed %.3f, pieces they spared %.3f; origins known %.3f; roots nearest on their cap %.3f; walk: nodes %.3f, leaves %.3f, tried %.3f; blocked from inside %.3f\n",
+               "convex caps passed %.3f, pieces they spared %.3f; origins known %.3f; roots nearest on their cap %.3f; walk: nodes %.3f, leaves %.3f, tried %.3f; blocked from inside %.3f; cleared by a supporting plane %.3f\n",
                c.graze_miss / N, c.graze_far / N, c.graze_other / N, c.closest_evals / N, c.cap_passed / N,
                c.cap_skipped / N, c.origin_known / N, c.cap_nearest / N, c.nodes / N, c.leaves / N, c.domains / N,
-               c.inside_proved / N);
+               c.inside_proved / N, c.support_proved / N);
 #endif
         return med;
     };

@@ -45,7 +45,8 @@ struct Counters {
              cap_nearest = 0,  ///< roots proved nearest by their cap's tangent plane
              deferred_into = 0,  ///< shadow rays' origin pieces left for later: the ray goes into their bend
              origin_known = 0,   ///< origins' tangent planes at the hit the ray was spawned from
-             inside_proved = 0;  ///< shadow rays blocked by parity from inside a closed surface
+             inside_proved = 0,  ///< shadow rays blocked by parity from inside a closed surface
+             support_proved = 0;  ///< rays shown to miss by a supporting tangent plane
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)

@@ -19,6 +19,7 @@
 
 #include "trace/domain_iteration.h"
 #include "trace/inside_proof.h"
+#include "trace/support_proof.h"
 
 #include <drjit/packet.h>
 
@@ -48,10 +49,13 @@ public:
         build();
         m_inside.build(iteration.surfaces(), tree.scale, 0,
                        [this](const RayD &r) { return intersect(r, false); });
+        m_support.build(iteration.surfaces(), tree.scale, 0);
     }
 
     /// The parity proof of shadow rays that start inside a closed surface.
     const InsideProof &inside_proof() const { return m_inside; }
+    /// The supporting planes of rays that leave the figure's hull.
+    const SupportProof &support_proof() const { return m_support; }
 
     /// Unique to this walk over the process's life (OriginLanes' owner).
     uint64_t serial() const { return m_serial; }
@@ -60,9 +64,11 @@ public:
     /// domains; with `any_hit` (shadow rays) the first one found. With
     /// `traversal_only` the walk is done and every domain reports no root.
     /// `origin`: the last hit (remember()) of the ray's caller, used when
-    /// the ray starts there (a ray spawned from it).
+    /// the ray starts there (a ray spawned from it). `support`: let the
+    /// supporting planes answer (support_proof.h; off for the tests'
+    /// reference).
     Hit intersect(const RayD &ray, bool any_hit, bool traversal_only = false,
-                  OriginPoint *origin = nullptr) const {
+                  OriginPoint *origin = nullptr, bool support = true) const {
         Hit best;
         VECSURF_COUNT(lanes);
         Walk walk(*this, ray);
@@ -87,6 +93,11 @@ public:
         // (made here, once a leaf is reached: nothing of it is built for the rest)
         DomainIteration::PreparedRay pr = m_iteration.prepare(ray);
         pr.origin = origin;
+        if (support && m_support.active() && m_support.clears(ray, pr.inv_d, m_tree.pieces[m_leaves[(size_t) leaf].piece], origin)) {
+            // A ray above a tangent plane that the whole figure keeps below (support_proof.h)
+            VECSURF_COUNT(support_proved);
+            return best;
+        }
         // Pieces the ray crosses at most once where that crossing is known (a
         // piece lies in several domains): nothing nearer there
         uint32_t best_piece = (uint32_t) -1;
@@ -174,7 +185,8 @@ public:
     const std::vector<LeafPiece> &leaves() const { return m_leaves; }
     int32_t root() const { return m_root; }
     uint64_t memory_bytes() const {
-        return m_nodes.size() * sizeof(WideNode) + m_leaves.size() * sizeof(LeafPiece) + m_inside.memory_bytes();
+        return m_nodes.size() * sizeof(WideNode) + m_leaves.size() * sizeof(LeafPiece) + m_inside.memory_bytes() +
+               m_support.memory_bytes();
     }
 
 private:
@@ -411,6 +423,7 @@ private:
     int32_t m_root = Empty;
     Box m_bounds;
     InsideProof m_inside;
+    SupportProof m_support;
 };
 
 /**
@@ -428,10 +441,11 @@ public:
     /// Trace lane i's ray; one that is not a shadow ray leaves its hit. (A
     /// miss leaves the entry: the ray may have been spawned from another
     /// shape that shares the tree, whose callback is still to come.)
-    Hit intersect(const TreeTraversal &walk, size_t i, const RayD &ray, bool any_hit, bool traversal_only) {
+    Hit intersect(const TreeTraversal &walk, size_t i, const RayD &ray, bool any_hit, bool traversal_only,
+                  bool support = true) {
         i %= Lanes;
         OriginPoint *o = m_owner[i] == walk.serial() ? &m_at[i] : nullptr;
-        Hit h = walk.intersect(ray, any_hit, traversal_only, o);
+        Hit h = walk.intersect(ray, any_hit, traversal_only, o, support);
         if (!any_hit && h.valid()) {
             m_owner[i] = walk.serial();
             walk.remember(ray, h, m_at[i]);
