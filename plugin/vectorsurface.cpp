@@ -211,7 +211,9 @@ scene's Embree BVH: a ray that enters its box walks the classification tree's oc
 front to back (``tree_traversal.h``) and runs the per-domain iteration in the leaves it
 meets, until no box begins before the nearest root found; a shadow ray spawned into a
 closed surface (one untrimmed surface whose parameters wrap or collapse) is blocked by
-parity without a walk (``inside_proof.h``). Direct calls
+parity without a walk (``inside_proof.h``), and a ray spawned from a cell whose tangent
+planes the whole figure keeps to one side of, leaving on the other side, misses it by
+that plane after the walk's first leaf (``support_proof.h``). Direct calls
 (``shape.ray_intersect(ray)``, ``ray_test``, ``ray_intersect_preliminary``) walk the
 same tree in every variant and return the scene's hit. The ``cuda_*`` variants cannot
 trace it (see below). ``bbox()`` is the surface's own bounds (each coordinate's
