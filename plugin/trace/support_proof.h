@@ -77,7 +77,7 @@ public:
             total += (size_t) G * G;
             m_grid.push_back(g);
         }
-        // Every cell's data at three levels (1, 2 x 2, 4 x 4 parts)
+        // Every cell's parts (the cell now, its 2 x 2 and 4 x 4 parts when a test needs them)
         m_part.assign(total * Parts, Part());
         m_fine.reset(new std::once_flag[total]);
         m_second.assign(total * Parts, RectBounds2());
@@ -85,19 +85,17 @@ public:
         parallel_for((uint32_t) total, threads, [&](uint32_t b, uint32_t e) {
             for (uint32_t k = b; k < e; ++k) ok[k] = prepare(k, 0, 0);
         });
-        for (size_t k = 0; k < total; ++k) {
-            if (!ok[k]) {  // F unbounded somewhere: nothing is proved
-                m_part.clear();
-                m_grid.clear();
-                return;
-            }
-            m_bounds = k == 0 ? m_part[0].box : join(m_bounds, m_part[k * Parts].box);
+        // F unbounded somewhere: nothing is proved
+        const bool bounded = std::all_of(ok.begin(), ok.end(), [](char x) { return x != 0; });
+        if (bounded) {
+            for (size_t k = 0; k < total; ++k)
+                m_bounds = k == 0 ? m_part[0].box : join(m_bounds, m_part[k * Parts].box);
+            make_blocks();
+            m_sign.assign(total, 0);
+            parallel_for((uint32_t) total, threads, [&](uint32_t b, uint32_t e) {
+                for (uint32_t k = b; k < e; ++k) m_sign[k] = prove(k);
+            });
         }
-        make_blocks();
-        m_sign.assign(total, 0);
-        parallel_for((uint32_t) total, threads, [&](uint32_t b, uint32_t e) {
-            for (uint32_t k = b; k < e; ++k) m_sign[k] = prove(k);
-        });
         m_part = std::vector<Part>();
         m_fine.reset();
         m_second = std::vector<RectBounds2>();
@@ -373,12 +371,11 @@ private:
         for (int p = 0; p < 16; ++p) {
             const Interval *n = Q[p].n;
             if (definite(n, E[0], sign)) continue;
-            bool all = true;
-            for (int a = 1; a < 5 && all; ++a) all = definite(n, E[a], sign);
-            for (int a = 5; a < Parts && !all; ++a) {
+            bool halves = true;
+            for (int a = 1; a < 5 && halves; ++a) halves = definite(n, E[a], sign);
+            if (halves) continue;
+            for (int a = 5; a < Parts; ++a)
                 if (!definite(n, E[a], sign)) return false;
-                all = a == Parts - 1;
-            }
         }
         return true;
     }
