@@ -154,6 +154,10 @@ public:
             if (!evaluated) {
                 at = S.eval(u, v);
                 if (!DomainIteration::finite(at)) return false;
+                if (origin && step == 0) {  // kept: the walk's pieces read it (from_origin)
+                    origin->at = at;
+                    origin->evaluated = true;
+                }
             }
             evaluated = false;  // (after a step)
             const Vec3 n = vecsurf::cross(at.fu, at.fv) * (double) sign;
