@@ -38,6 +38,8 @@
 #include "sampling/area_sampling.h"
 #include "tree/parallel.h"
 
+#include <drjit/while_loop.h>
+
 #include <cmath>
 #include <vector>
 
@@ -119,7 +121,7 @@ public:
             std::vector<Float> w(m_surfaces);
             Float total = 0.f;
             for (uint32_t k = 0; k < m_surfaces; ++k) {
-                w[k] = importance(x, UInt32(k * m_per_surface), 0, active);
+                w[k] = importance(x, UInt32(k * m_per_surface), true, active);
                 total += w[k];
             }
             Float target = s * total, before = 0.f, chosen_w = 0.f;
@@ -136,32 +138,51 @@ public:
             prob = chosen_w / total;
             active &= total > 0.f;
         }
+        // Levels 1 .. L as symbolic loops (the tabulated levels, then those by
+        // moments): the kernel holds one level's code, not L of them, and
+        // LLVM's time to compile it grows faster than the code
         UInt32 i = 0, j = 0;
-        for (int l = 1; l <= m_levels; ++l) {
-            Float w[4], total = 0.f;
-            for (uint32_t c = 0; c < 4; ++c) {
-                w[c] = importance(x, node_index(surface, l, 2 * i + (c >> 1), 2 * j + (c & 1)), l, active);
-                total += w[c];
-            }
-            Float target = s * total, before = 0.f, chosen_w = w[3];
-            UInt32 child = 3;
-            Mask found = false;
-            for (uint32_t c = 0; c < 3; ++c) {
-                Mask here = !found && target < before + w[c];
-                child = dr::select(here, UInt32(c), child);
-                chosen_w = dr::select(here, w[c], chosen_w);
-                Float b = before;
-                s = dr::select(here, (target - b) / dr::maximum(w[c], dr::Smallest<Float>), s);
-                found |= here;
-                before += w[c];
-            }
-            s = dr::select(found, s, (target - before) / dr::maximum(w[3], dr::Smallest<Float>));
-            s = dr::clip(s, 0.f, dr::OneMinusEpsilon<Float>);
-            prob *= chosen_w / total;
-            active &= total > 0.f;
-            i = 2 * i + (child >> 1);
-            j = 2 * j + (child & 1);
-        }
+        auto descend = [&](int first, int last, bool tab) {
+            if (first > last) return;
+            UInt32 l = (uint32_t) first, off = offset(0, first), side = 1u << first;
+            std::tie(l, off, side, i, j, s, prob, active) = dr::while_loop(
+                std::make_tuple(l, off, side, i, j, s, prob, active),
+                [last](const UInt32 &l, const UInt32 &, const UInt32 &, const UInt32 &, const UInt32 &,
+                       const Float &, const Float &, const Mask &) { return l <= (uint32_t) last; },
+                [&, tab](UInt32 &l, UInt32 &off, UInt32 &side, UInt32 &i, UInt32 &j, Float &s, Float &prob,
+                         Mask &active) {
+                    UInt32 base = surface * m_per_surface + off;
+                    Float w[4], total = 0.f;
+                    for (uint32_t c = 0; c < 4; ++c) {
+                        w[c] = importance(x, base + (2 * i + (c >> 1)) * side + 2 * j + (c & 1), tab, active);
+                        total += w[c];
+                    }
+                    Float target = s * total, before = 0.f, chosen_w = w[3];
+                    UInt32 child = 3;
+                    Mask found = false;
+                    for (uint32_t c = 0; c < 3; ++c) {
+                        Mask here = !found && target < before + w[c];
+                        child = dr::select(here, UInt32(c), child);
+                        chosen_w = dr::select(here, w[c], chosen_w);
+                        Float b = before;
+                        s = dr::select(here, (target - b) / dr::maximum(w[c], dr::Smallest<Float>), s);
+                        found |= here;
+                        before += w[c];
+                    }
+                    s = dr::select(found, s, (target - before) / dr::maximum(w[3], dr::Smallest<Float>));
+                    s = dr::clip(s, 0.f, dr::OneMinusEpsilon<Float>);
+                    prob *= chosen_w / total;
+                    active &= total > 0.f;
+                    i = 2 * i + (child >> 1);
+                    j = 2 * j + (child & 1);
+                    off += side * side;
+                    side *= 2u;
+                    l += 1u;
+                },
+                "vecsurf_solid_angle_sample");
+        };
+        descend(1, m_table_levels, true);
+        descend(m_table_levels + 1, m_levels, false);
         ParameterPoint q;
         q.surface = surface;
         q.R = I.ranges_of(surface, active);
@@ -182,24 +203,41 @@ public:
         if (m_surfaces > 1) {
             Float total = 0.f, mine = 0.f;
             for (uint32_t k = 0; k < m_surfaces; ++k) {
-                Float w = importance(x, UInt32(k * m_per_surface), 0, active);
+                Float w = importance(x, UInt32(k * m_per_surface), true, active);
                 total += w;
                 mine = dr::select(q.surface == k, w, mine);
             }
             prob = mine / total;
         }
-        for (int l = 1; l <= m_levels; ++l) {
-            UInt32 i = ci >> (uint32_t) (m_levels - l), j = cj >> (uint32_t) (m_levels - l);
-            UInt32 pi = i >> 1u, pj = j >> 1u;
-            Float total = 0.f, mine = 0.f;
-            for (uint32_t c = 0; c < 4; ++c) {
-                UInt32 ii = 2 * pi + (c >> 1), jj = 2 * pj + (c & 1);
-                Float w = importance(x, node_index(q.surface, l, ii, jj), l, active);
-                total += w;
-                mine = dr::select(ii == i && jj == j, w, mine);
-            }
-            prob *= mine / total;
-        }
+        // The same loops as sample()'s, along the path that (ci, cj) spells out
+        auto ascend = [&](int first, int last, bool tab) {
+            if (first > last) return;
+            UInt32 l = (uint32_t) first, off = offset(0, first), side = 1u << first;
+            std::tie(l, off, side, prob) = dr::while_loop(
+                std::make_tuple(l, off, side, prob),
+                [last](const UInt32 &l, const UInt32 &, const UInt32 &, const Float &) {
+                    return l <= (uint32_t) last;
+                },
+                [&, tab](UInt32 &l, UInt32 &off, UInt32 &side, Float &prob) {
+                    UInt32 shift = (uint32_t) m_levels - l;
+                    UInt32 i = ci >> shift, j = cj >> shift;
+                    UInt32 pi = i >> 1u, pj = j >> 1u, base = q.surface * m_per_surface + off;
+                    Float total = 0.f, mine = 0.f;
+                    for (uint32_t c = 0; c < 4; ++c) {
+                        UInt32 ii = 2 * pi + (c >> 1), jj = 2 * pj + (c & 1);
+                        Float w = importance(x, base + ii * side + jj, tab, active);
+                        total += w;
+                        mine = dr::select(ii == i && jj == j, w, mine);
+                    }
+                    prob *= mine / total;
+                    off += side * side;
+                    side *= 2u;
+                    l += 1u;
+                },
+                "vecsurf_solid_angle_probability");
+        };
+        ascend(1, m_table_levels, true);
+        ascend(m_table_levels + 1, m_levels, false);
         return dr::select(active && prob > 0.f, prob, 0.f);
     }
 
@@ -280,9 +318,6 @@ private:
     /// Surface k's node (l, i, j): level l holds 2^l x 2^l nodes.
     uint32_t offset(uint32_t k, int l) const {
         return k * m_per_surface + (uint32_t) ((((size_t) 1 << (2 * l)) - 1) / 3);
-    }
-    UInt32 node_index(const UInt32 &k, int l, const UInt32 &i, const UInt32 &j) const {
-        return k * m_per_surface + (uint32_t) ((((size_t) 1 << (2 * l)) - 1) / 3) + i * (uint32_t) (1 << l) + j;
     }
 
     /// P(w) of a node by its moments (the model of the top), in double.
@@ -393,8 +428,9 @@ private:
         for (int a = 0; a < 6; ++a) f[8 + a] = (ScalarFloat) n.Q[a];
     }
 
-    /// The importance from x of a node of level l (see the top).
-    Float importance(const Point3f &x, const UInt32 &node, int l, Mask active) const {
+    /// The importance from x of a node (see the top); `tab`: a node of the
+    /// tabulated levels.
+    Float importance(const Point3f &x, const UInt32 &node, bool tab, Mask active) const {
         Float f[NodeFields];
         for (uint32_t k = 0; k < NodeFields; ++k)
             f[k] = dr::gather<Float>(m_nodes, node * NodeFields + k, active);
@@ -410,7 +446,7 @@ private:
         Float h = dr::sqrt(3.f * dr::maximum(wQw * inv_area - mean * mean, 0.f));
         Float straddle = dr::square(mean + h) / (4.f * dr::maximum(h, dr::Smallest<Float>));
         Float projected = area * dr::select(mean >= h, mean, dr::select(mean <= -h, 0.f, straddle));
-        if (l <= m_table_levels) {
+        if (tab) {
             // node's place among its surface's first nodes, the tabulated ones
             UInt32 k = node / m_per_surface, local = node - k * m_per_surface;
             projected = tabulated((k * m_table_nodes + local) * Bins, w, active);
