@@ -46,7 +46,7 @@ namespace vecsurf {
 
 class SupportProof {
 public:
-    static constexpr int MaxCells = 1024;   ///< per figure, over its surfaces
+    static constexpr int MaxCells = 4096;   ///< per figure, over its surfaces
     static constexpr int MaxSurfaces = 64;  ///< beyond: no proof (the build's pairs grow as the square)
     static constexpr int MaxK = 6;          ///< D's cells beyond C, at most, each way
 
@@ -100,6 +100,8 @@ public:
         m_fine.reset();
         m_second = std::vector<RectBounds2>();
         m_block = std::vector<BlockOf>();
+        m_super = std::vector<BlockOf>();
+        m_inner = std::vector<uint32_t>();
         for (int8_t s : m_sign) m_proved += s != 0;
         if (m_proved == 0) {
             m_sign.clear();
@@ -227,6 +229,7 @@ private:
         uint32_t surface;
         int i0, i1, j0, j1;
         Part whole;
+        uint32_t first, count;  ///< (a block of blocks) its blocks in m_inner
     };
     static constexpr int Parts = 1 + 4 + 16;
 
@@ -295,27 +298,38 @@ private:
         std::call_once(m_fine[k], [&] { prepare(k, 1, 2); });
     }
 
-    /// The blocks of Block x Block cells of every surface (their bounds).
+    /// The blocks of Block x Block cells of every surface (their bounds), and
+    /// the blocks of Block x Block of those (their blocks listed in m_inner).
     void make_blocks() {
         m_block.clear();
+        m_super.clear();
+        m_inner.clear();
+        auto bounds = [&](BlockOf &b) {
+            const Grid &g = m_grid[b.surface];
+            bool first = true;
+            for (int j = b.j0; j < b.j1; ++j)
+                for (int i = b.i0; i < b.i1; ++i) {
+                    const Part &P = m_part[(size_t) (g.first + j * g.gu + i) * Parts];
+                    for (int x = 0; x < 3; ++x) b.whole.p[x] = first ? P.p[x] : hull(b.whole.p[x], P.p[x]);
+                    first = false;
+                }
+        };
+        constexpr int S = Block * Block;
         for (uint32_t s = 0; s < (uint32_t) m_grid.size(); ++s) {
             const Grid &g = m_grid[s];
-            for (int j0 = 0; j0 < g.gv; j0 += Block)
-                for (int i0 = 0; i0 < g.gu; i0 += Block) {
-                    BlockOf b;
-                    b.surface = s;
-                    b.i0 = i0;
-                    b.j0 = j0;
-                    b.i1 = std::min(g.gu, i0 + Block);
-                    b.j1 = std::min(g.gv, j0 + Block);
-                    bool first = true;
-                    for (int j = b.j0; j < b.j1; ++j)
-                        for (int i = b.i0; i < b.i1; ++i) {
-                            const Part &P = m_part[(size_t) (g.first + j * g.gu + i) * Parts];
-                            for (int x = 0; x < 3; ++x) b.whole.p[x] = first ? P.p[x] : hull(b.whole.p[x], P.p[x]);
-                            first = false;
+            for (int J0 = 0; J0 < g.gv; J0 += S)
+                for (int I0 = 0; I0 < g.gu; I0 += S) {
+                    BlockOf sb{ s, I0, std::min(g.gu, I0 + S), J0, std::min(g.gv, J0 + S), Part(), (uint32_t) m_inner.size(), 0 };
+                    bounds(sb);
+                    for (int j0 = J0; j0 < sb.j1; j0 += Block)
+                        for (int i0 = I0; i0 < sb.i1; i0 += Block) {
+                            BlockOf b{ s, i0, std::min(g.gu, i0 + Block), j0, std::min(g.gv, j0 + Block), Part(), 0, 0 };
+                            bounds(b);
+                            m_inner.push_back((uint32_t) m_block.size());
+                            m_block.push_back(b);
+                            ++sb.count;
                         }
-                    m_block.push_back(b);
+                    m_super.push_back(sb);
                 }
         }
     }
@@ -340,21 +354,27 @@ private:
         return g0 + 0.5 * (gu * (Q.u1 - Q.u0) + gv * (Q.v1 - Q.v0)) < -slack;
     }
 
-    /// The far test of cell q against cell x, both halved where it fails
-    /// (twice): parts 1 + a + 2 b are the halves, 5 + a + 4 b the quarters.
+    /// The far test of cell q against cell x; a pair of parts that fails is
+    /// halved, both parts, and each of its pairs of halves that fails halved
+    /// again (parts 1 + a + 2 b are the halves, 5 + a + 4 b the quarters).
     bool far_cell(uint32_t q, uint32_t x, double sign) const {
         const Part *Q = &m_part[(size_t) q * Parts], *X = &m_part[(size_t) x * Parts];
         if (far_part(Q[0], X[0], sign)) return true;
         fine(q);
         fine(x);
-        for (int level = 1, first = 1; level < 3; first += (1 << (2 * level)), ++level) {
-            const int m = 1 << (2 * level);
-            bool all = true;
-            for (int a = 0; a < m && all; ++a)
-                for (int b = 0; b < m && all; ++b) all = far_part(Q[first + a], X[first + b], sign);
-            if (all) return true;
-        }
-        return false;
+        auto half = [](int a, int b) { return 1 + a + 2 * b; };
+        auto quarter = [](int a, int b) { return 5 + a + 4 * b; };
+        for (int qa = 0; qa < 4; ++qa)
+            for (int xa = 0; xa < 4; ++xa) {
+                const int qi = qa & 1, qj = qa >> 1, xi = xa & 1, xj = xa >> 1;
+                if (far_part(Q[half(qi, qj)], X[half(xi, xj)], sign)) continue;
+                for (int qb = 0; qb < 4; ++qb)
+                    for (int xb = 0; xb < 4; ++xb)
+                        if (!far_part(Q[quarter(2 * qi + (qb & 1), 2 * qj + (qb >> 1))],
+                                      X[quarter(2 * xi + (xb & 1), 2 * xj + (xb >> 1))], sign))
+                            return false;
+            }
+        return true;
     }
 
     /// sigma N(Q) . F''(E) negative semi-definite for every N in n, F'' in r2.
@@ -469,20 +489,27 @@ private:
                 const int wi = ((ii % g.gu) + g.gu) % g.gu, wj = ((jj % g.gv) + g.gv) % g.gv;
                 if (!in_d(s, wi, wj) && !far_cell(k, g.first + (uint32_t) (wj * g.gu + wi), sign)) return false;
             }
-        bool ok = true;
-        for (const BlockOf &b : m_block) {
-            bool any_d = false;
-            for (int jj = b.j0; jj < b.j1 && !any_d; ++jj)
-                for (int ii = b.i0; ii < b.i1 && !any_d; ++ii) any_d = in_d(b.surface, ii, jj);
-            // A block clear of D and below the plane as a whole: its cells are
-            if (!any_d && far_part(m_part[(size_t) k * Parts], b.whole, sign, true)) continue;
-            const Grid &gb = m_grid[b.surface];
-            for (int jj = b.j0; jj < b.j1 && ok; ++jj)
-                for (int ii = b.i0; ii < b.i1 && ok; ++ii)
-                    if (!in_d(b.surface, ii, jj)) ok = far_cell(k, gb.first + (uint32_t) (jj * gb.gu + ii), sign);
-            if (!ok) break;
+        auto touches_d = [&](const BlockOf &b) {
+            for (int jj = b.j0; jj < b.j1; ++jj)
+                for (int ii = b.i0; ii < b.i1; ++ii)
+                    if (in_d(b.surface, ii, jj)) return true;
+            return false;
+        };
+        // A block (of blocks) clear of D and below the plane as a whole: its cells are
+        const Part &C = m_part[(size_t) k * Parts];
+        for (const BlockOf &sb : m_super) {
+            if (!touches_d(sb) && far_part(C, sb.whole, sign, true)) continue;
+            for (uint32_t n = sb.first; n < sb.first + sb.count; ++n) {
+                const BlockOf &b = m_block[m_inner[n]];
+                if (!touches_d(b) && far_part(C, b.whole, sign, true)) continue;
+                const Grid &gb = m_grid[b.surface];
+                for (int jj = b.j0; jj < b.j1; ++jj)
+                    for (int ii = b.i0; ii < b.i1; ++ii)
+                        if (!in_d(b.surface, ii, jj) && !far_cell(k, gb.first + (uint32_t) (jj * gb.gu + ii), sign))
+                            return false;
+            }
         }
-        return ok;
+        return true;
     }
 
     const std::vector<Surface> *m_s = nullptr;
@@ -491,7 +518,8 @@ private:
     mutable std::vector<Part> m_part;
     mutable std::vector<RectBounds2> m_second;
     std::unique_ptr<std::once_flag[]> m_fine;
-    std::vector<BlockOf> m_block;
+    std::vector<BlockOf> m_block, m_super;
+    std::vector<uint32_t> m_inner;
     std::vector<int8_t> m_sign;
     size_t m_proved = 0;
     double m_scale = 1, m_seconds = 0;
