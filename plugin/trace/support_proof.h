@@ -12,7 +12,8 @@
         sigma (x - F(q)) . N(q) <= 0   for every point x of it,
     a ray segment that stays strictly on the other side meets nothing. It is
     proved at build time for every q in a parameter cell C (a grid per
-    surface), in two parts:
+    surface, 4 096 cells in all: a narrower cell is proved nearer a pole,
+    where the parameters' form is indefinite), in two parts:
      - near C, on the rectangle D of the cells up to K beyond it (unwrapped;
        convex): with delta = x - q,
            N(q) . (F(x) - F(q)) = int_0^1 (1 - s) N(q) . F''(q + s delta)[delta, delta] ds
@@ -22,7 +23,8 @@
      - every other cell E' of every surface, by the mean value theorem in q
        (the gradient of g(q) = (x - F(q)) . N(q) is (x - F) . N_u, N_v, as
        F_u . N = F_v . N = 0): g(q) <= g(q_C) + sum_k |(x - F(C)) . N_k(C)| h_k / 2
-       for x in the bounds of F(E'), both halved until it holds (twice).
+       for x in the bounds of F(E'), both halved until it holds (twice;
+       blocks of 4 x 4 and 16 x 16 cells first, as one).
     At run time the point q is the hit the ray was spawned from when the
     shape knows it, else the foot of the ray's origin on the first piece the
     walk reaches (linearized, then one Gauss-Newton step on F per try); the
