@@ -138,46 +138,56 @@ public:
             prob = chosen_w / total;
             active &= total > 0.f;
         }
-        // Levels 1 .. L as symbolic loops (the tabulated levels, then those by
-        // moments): the kernel holds one level's code, not L of them, and
-        // LLVM's time to compile it grows faster than the code
+        /* Levels 1 .. L as symbolic loops (the tabulated levels, then those by
+           moments), one child per iteration: the kernel holds one
+           importance's code, not 4 L of them, as LLVM's time to compile a
+           kernel grows faster than its code. A level's four importances are
+           kept in w[] until its last child, then one of them is taken. */
         UInt32 i = 0, j = 0;
         auto descend = [&](int first, int last, bool tab) {
             if (first > last) return;
-            UInt32 l = (uint32_t) first, off = offset(0, first), side = 1u << first;
-            std::tie(l, off, side, i, j, s, prob, active) = dr::while_loop(
-                std::make_tuple(l, off, side, i, j, s, prob, active),
+            UInt32 l = (uint32_t) first, c = 0, off = offset(0, first), side = 1u << first;
+            Float w0 = 0.f, w1 = 0.f, w2 = 0.f, w3 = 0.f;
+            std::tie(l, c, off, side, i, j, s, prob, active, w0, w1, w2, w3) = dr::while_loop(
+                std::make_tuple(l, c, off, side, i, j, s, prob, active, w0, w1, w2, w3),
                 [last](const UInt32 &l, const UInt32 &, const UInt32 &, const UInt32 &, const UInt32 &,
-                       const Float &, const Float &, const Mask &) { return l <= (uint32_t) last; },
-                [&, tab](UInt32 &l, UInt32 &off, UInt32 &side, UInt32 &i, UInt32 &j, Float &s, Float &prob,
-                         Mask &active) {
-                    UInt32 base = surface * m_per_surface + off;
-                    Float w[4], total = 0.f;
-                    for (uint32_t c = 0; c < 4; ++c) {
-                        w[c] = importance(x, base + (2 * i + (c >> 1)) * side + 2 * j + (c & 1), tab, active);
-                        total += w[c];
-                    }
+                       const UInt32 &, const Float &, const Float &, const Mask &, const Float &, const Float &,
+                       const Float &, const Float &) { return l <= (uint32_t) last; },
+                [&, tab](UInt32 &l, UInt32 &c, UInt32 &off, UInt32 &side, UInt32 &i, UInt32 &j, Float &s,
+                         Float &prob, Mask &active, Float &w0, Float &w1, Float &w2, Float &w3) {
+                    UInt32 node = surface * m_per_surface + off + (2 * i + (c >> 1)) * side + 2 * j + (c & 1u);
+                    Float wc = importance(x, node, tab, active);
+                    w0 = dr::select(c == 0u, wc, w0);
+                    w1 = dr::select(c == 1u, wc, w1);
+                    w2 = dr::select(c == 2u, wc, w2);
+                    w3 = dr::select(c == 3u, wc, w3);
+                    Mask end = c == 3u;
+                    const Float w[4] = { w0, w1, w2, w3 };
+                    Float total = 0.f;
+                    for (uint32_t k = 0; k < 4; ++k) total += w[k];
                     Float target = s * total, before = 0.f, chosen_w = w[3];
                     UInt32 child = 3;
                     Mask found = false;
-                    for (uint32_t c = 0; c < 3; ++c) {
-                        Mask here = !found && target < before + w[c];
-                        child = dr::select(here, UInt32(c), child);
-                        chosen_w = dr::select(here, w[c], chosen_w);
+                    Float t = s;
+                    for (uint32_t k = 0; k < 3; ++k) {
+                        Mask here = !found && target < before + w[k];
+                        child = dr::select(here, UInt32(k), child);
+                        chosen_w = dr::select(here, w[k], chosen_w);
                         Float b = before;
-                        s = dr::select(here, (target - b) / dr::maximum(w[c], dr::Smallest<Float>), s);
+                        t = dr::select(here, (target - b) / dr::maximum(w[k], dr::Smallest<Float>), t);
                         found |= here;
-                        before += w[c];
+                        before += w[k];
                     }
-                    s = dr::select(found, s, (target - before) / dr::maximum(w[3], dr::Smallest<Float>));
-                    s = dr::clip(s, 0.f, dr::OneMinusEpsilon<Float>);
-                    prob *= chosen_w / total;
-                    active &= total > 0.f;
-                    i = 2 * i + (child >> 1);
-                    j = 2 * j + (child & 1);
-                    off += side * side;
-                    side *= 2u;
-                    l += 1u;
+                    t = dr::select(found, t, (target - before) / dr::maximum(w[3], dr::Smallest<Float>));
+                    s = dr::select(end, dr::clip(t, 0.f, dr::OneMinusEpsilon<Float>), s);
+                    prob = dr::select(end, prob * (chosen_w / total), prob);
+                    active &= !end || total > 0.f;
+                    i = dr::select(end, 2 * i + (child >> 1), i);
+                    j = dr::select(end, 2 * j + (child & 1u), j);
+                    off = dr::select(end, off + side * side, off);
+                    side = dr::select(end, side * 2u, side);
+                    l = dr::select(end, l + 1u, l);
+                    c = dr::select(end, UInt32(0u), c + 1u);
                 },
                 "vecsurf_solid_angle_sample");
         };
@@ -212,27 +222,28 @@ public:
         // The same loops as sample()'s, along the path that (ci, cj) spells out
         auto ascend = [&](int first, int last, bool tab) {
             if (first > last) return;
-            UInt32 l = (uint32_t) first, off = offset(0, first), side = 1u << first;
-            std::tie(l, off, side, prob) = dr::while_loop(
-                std::make_tuple(l, off, side, prob),
-                [last](const UInt32 &l, const UInt32 &, const UInt32 &, const Float &) {
-                    return l <= (uint32_t) last;
-                },
-                [&, tab](UInt32 &l, UInt32 &off, UInt32 &side, Float &prob) {
+            UInt32 l = (uint32_t) first, c = 0, off = offset(0, first), side = 1u << first;
+            Float total = 0.f, mine = 0.f;
+            std::tie(l, c, off, side, prob, total, mine) = dr::while_loop(
+                std::make_tuple(l, c, off, side, prob, total, mine),
+                [last](const UInt32 &l, const UInt32 &, const UInt32 &, const UInt32 &, const Float &,
+                       const Float &, const Float &) { return l <= (uint32_t) last; },
+                [&, tab](UInt32 &l, UInt32 &c, UInt32 &off, UInt32 &side, Float &prob, Float &total,
+                         Float &mine) {
                     UInt32 shift = (uint32_t) m_levels - l;
                     UInt32 i = ci >> shift, j = cj >> shift;
-                    UInt32 pi = i >> 1u, pj = j >> 1u, base = q.surface * m_per_surface + off;
-                    Float total = 0.f, mine = 0.f;
-                    for (uint32_t c = 0; c < 4; ++c) {
-                        UInt32 ii = 2 * pi + (c >> 1), jj = 2 * pj + (c & 1);
-                        Float w = importance(x, base + ii * side + jj, tab, active);
-                        total += w;
-                        mine = dr::select(ii == i && jj == j, w, mine);
-                    }
-                    prob *= mine / total;
-                    off += side * side;
-                    side *= 2u;
-                    l += 1u;
+                    UInt32 ii = 2 * (i >> 1u) + (c >> 1), jj = 2 * (j >> 1u) + (c & 1u);
+                    Float w = importance(x, q.surface * m_per_surface + off + ii * side + jj, tab, active);
+                    total += w;
+                    mine = dr::select(ii == i && jj == j, w, mine);
+                    Mask end = c == 3u;
+                    prob = dr::select(end, prob * (mine / total), prob);
+                    total = dr::select(end, 0.f, total);
+                    mine = dr::select(end, 0.f, mine);
+                    off = dr::select(end, off + side * side, off);
+                    side = dr::select(end, side * 2u, side);
+                    l = dr::select(end, l + 1u, l);
+                    c = dr::select(end, UInt32(0u), c + 1u);
                 },
                 "vecsurf_solid_angle_probability");
         };
