@@ -103,7 +103,6 @@ public:
         m_second = std::vector<RectBounds2>();
         m_block = std::vector<BlockOf>();
         m_super = std::vector<BlockOf>();
-        m_inner = std::vector<uint32_t>();
         for (int8_t s : m_sign) m_proved += s != 0;
         if (m_proved == 0) {
             m_sign.clear();
@@ -231,7 +230,7 @@ private:
         uint32_t surface;
         int i0, i1, j0, j1;
         Part whole;
-        uint32_t first, count;  ///< (a block of blocks) its blocks in m_inner
+        uint32_t first, count;  ///< (a block of blocks) its blocks in m_block
     };
     static constexpr int Parts = 1 + 4 + 16;
 
@@ -301,11 +300,10 @@ private:
     }
 
     /// The blocks of Block x Block cells of every surface (their bounds), and
-    /// the blocks of Block x Block of those (their blocks listed in m_inner).
+    /// the blocks of Block x Block of those (their blocks in a row of m_block).
     void make_blocks() {
         m_block.clear();
         m_super.clear();
-        m_inner.clear();
         auto bounds = [&](BlockOf &b) {
             const Grid &g = m_grid[b.surface];
             bool first = true;
@@ -321,13 +319,12 @@ private:
             const Grid &g = m_grid[s];
             for (int J0 = 0; J0 < g.gv; J0 += S)
                 for (int I0 = 0; I0 < g.gu; I0 += S) {
-                    BlockOf sb{ s, I0, std::min(g.gu, I0 + S), J0, std::min(g.gv, J0 + S), Part(), (uint32_t) m_inner.size(), 0 };
+                    BlockOf sb{ s, I0, std::min(g.gu, I0 + S), J0, std::min(g.gv, J0 + S), Part(), (uint32_t) m_block.size(), 0 };
                     bounds(sb);
                     for (int j0 = J0; j0 < sb.j1; j0 += Block)
                         for (int i0 = I0; i0 < sb.i1; i0 += Block) {
                             BlockOf b{ s, i0, std::min(g.gu, i0 + Block), j0, std::min(g.gv, j0 + Block), Part(), 0, 0 };
                             bounds(b);
-                            m_inner.push_back((uint32_t) m_block.size());
                             m_block.push_back(b);
                             ++sb.count;
                         }
@@ -502,7 +499,7 @@ private:
         for (const BlockOf &sb : m_super) {
             if (!touches_d(sb) && far_part(C, sb.whole, sign, true)) continue;
             for (uint32_t n = sb.first; n < sb.first + sb.count; ++n) {
-                const BlockOf &b = m_block[m_inner[n]];
+                const BlockOf &b = m_block[n];
                 if (!touches_d(b) && far_part(C, b.whole, sign, true)) continue;
                 const Grid &gb = m_grid[b.surface];
                 for (int jj = b.j0; jj < b.j1; ++jj)
@@ -521,7 +518,6 @@ private:
     mutable std::vector<RectBounds2> m_second;
     std::unique_ptr<std::once_flag[]> m_fine;
     std::vector<BlockOf> m_block, m_super;
-    std::vector<uint32_t> m_inner;
     std::vector<int8_t> m_sign;
     size_t m_proved = 0;
     double m_scale = 1, m_seconds = 0;
