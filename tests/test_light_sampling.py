@@ -146,3 +146,27 @@ def test_never_worse_than_area_sampling(name):
 def test_emitter_sampling_parameter_is_checked():
     with pytest.raises(RuntimeError, match="emitter_sampling"):
         mi.load_dict(vector_sphere(1.0, (0, 0, 0), emit=1.0, sampling="cosine"))
+
+
+def _largest_kernel_ops(sampling: str) -> int:
+    """Operations of the largest kernel of a small `path` render lit by the
+    vector light (Dr.Jit's kernel history)."""
+    scene = occluder_scene(vector_sphere(0.05, (4, 0, 4), 1000.0, sampling), 4, 8)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        dr.eval(mi.render(scene, seed=1))
+        history = dr.kernel_history((dr.KernelType.JIT,))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return max(k["operation_count"] for k in history)
+
+
+def test_solid_angle_walk_is_a_loop_in_the_kernel():
+    """The walk down the quadtree is a symbolic loop that holds one node's
+    importance: unrolled over its 8 levels and 4 children it added 6 444
+    operations to this kernel, and LLVM took seconds to compile it (docs/
+    differentiable.md, "The whole case"); a loop over levels with the four
+    children inline added 1 769. Now it adds 723."""
+    extra = _largest_kernel_ops("solid_angle") - _largest_kernel_ops("area")
+    assert 0 < extra < 1500, extra
