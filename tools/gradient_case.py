@@ -28,18 +28,6 @@ import vecsurf  # noqa: E402,F401
 
 import shadow_gradient as sg  # noqa: E402
 
-T = mi.ScalarTransform4f
-
-
-def light(kind):
-    c, r = [4.0, 0.0, 4.0], 0.05
-    em = {"type": "area", "radiance": {"type": "rgb", "value": 1000.0}}
-    if kind == "builtin":
-        return {"type": "sphere", "center": c, "radius": r, "emitter": em}
-    return {"type": "vectorsurface", "x": f"{r}*sin(u)*cos(v)", "y": f"{r}*sin(u)*sin(v)",
-            "z": f"{r}*cos(u)", "u_max": "pi", "v_max": "2*pi",
-            "to_world": T().translate(c), "emitter": em}
-
 
 def kernels():
     """(LLVM compile s, execution s, the largest kernel's execution s and ops)
@@ -51,22 +39,8 @@ def kernels():
 
 
 def case(occ, lit, res, name, fd_spp, fwd_spp, bwd_spp, h, seed):
-    orig = sg.scene
-
-    def scene_with_light(kind, res):  # shadow_gradient's scene, the light's kind swapped
-        d = {
-            "type": "scene",
-            "plane": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
-            "occluder": sg.occluder(kind),
-            "light": light(lit),
-            "sensor": {"type": "perspective",
-                       "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
-                       "film": {"type": "hdrfilm", "rfilter": {"type": "box"}, "width": res,
-                                "height": res, "sample_border": True, "pixel_format": "rgb"}},
-        }
-        return mi.load_dict(d, optimize=False)
-
-    sg.scene = scene_with_light
+    kept = sg.LIGHT
+    sg.LIGHT = lit
     try:
         out = {}
         dr.kernel_history_clear()
@@ -90,7 +64,7 @@ def case(occ, lit, res, name, fd_spp, fwd_spp, bwd_spp, h, seed):
         out["bwd"] = (time.time() - t0, b, kernels())
         return out
     finally:
-        sg.scene = orig
+        sg.LIGHT = kept
 
 
 def main():

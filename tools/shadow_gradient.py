@@ -9,7 +9,8 @@ central differences of `path` renders.
 The scene is the suite's (a unit `rectangle` at z = 0, the occluder of radius 0.25
 at (2, 0, 2), a light of radius 0.05 at (4, 0, 4) with radiance 1000, the camera
 at (0, 0, 4) looking at the origin, box filter); the light is a built-in sphere
-(the suite's is a mesh of one) for both occluders.
+(the suite's is a mesh of one) for both occluders, or a vector sphere where LIGHT
+says so (tools/gradient_case.py).
 """
 
 import argparse
@@ -36,13 +37,26 @@ def occluder(kind):
             "to_world": T().translate(list(CENTRE))}
 
 
+LIGHT = "builtin"  # the light's kind (tools/gradient_case.py sets it)
+
+
+def light(kind):
+    """The suite's light: a sphere of radius 0.05 at (4, 0, 4), radiance 1000."""
+    c, r = [4.0, 0.0, 4.0], 0.05
+    em = {"type": "area", "radiance": {"type": "rgb", "value": 1000.0}}
+    if kind == "builtin":
+        return {"type": "sphere", "center": c, "radius": r, "emitter": em}
+    return {"type": "vectorsurface", "x": f"{r}*sin(u)*cos(v)", "y": f"{r}*sin(u)*sin(v)",
+            "z": f"{r}*cos(u)", "u_max": "pi", "v_max": "2*pi",
+            "to_world": T().translate(c), "emitter": em}
+
+
 def scene(kind, res):
     return mi.load_dict({
         "type": "scene",
         "plane": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
         "occluder": occluder(kind),
-        "light": {"type": "sphere", "center": [4.0, 0.0, 4.0], "radius": 0.05,
-                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1000.0}}},
+        "light": light(LIGHT),
         "sensor": {"type": "perspective",
                    "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "rfilter": {"type": "box"}, "width": res,
