@@ -184,10 +184,7 @@ public:
                     active &= !end || total > 0.f;
                     i = dr::select(end, 2 * i + (child >> 1), i);
                     j = dr::select(end, 2 * j + (child & 1u), j);
-                    off = dr::select(end, off + side * side, off);
-                    side = dr::select(end, side * 2u, side);
-                    l = dr::select(end, l + 1u, l);
-                    c = dr::select(end, UInt32(0u), c + 1u);
+                    next_child(end, l, c, off, side);
                 },
                 "vecsurf_solid_angle_sample");
         };
@@ -240,10 +237,7 @@ public:
                     prob = dr::select(end, prob * (mine / total), prob);
                     total = dr::select(end, 0.f, total);
                     mine = dr::select(end, 0.f, mine);
-                    off = dr::select(end, off + side * side, off);
-                    side = dr::select(end, side * 2u, side);
-                    l = dr::select(end, l + 1u, l);
-                    c = dr::select(end, UInt32(0u), c + 1u);
+                    next_child(end, l, c, off, side);
                 },
                 "vecsurf_solid_angle_probability");
         };
@@ -324,6 +318,15 @@ private:
             for (int a = 0; a < 6; ++a) n.Q[a] += c[k]->Q[a];
         }
         return n;
+    }
+
+    /// The walks' step: the next child of the node, or after its fourth
+    /// (`end`) the first child of the next level's (offset, nodes per side).
+    static void next_child(const Mask &end, UInt32 &l, UInt32 &c, UInt32 &off, UInt32 &side) {
+        off = dr::select(end, off + side * side, off);
+        side = dr::select(end, side * 2u, side);
+        l = dr::select(end, l + 1u, l);
+        c = dr::select(end, UInt32(0u), c + 1u);
     }
 
     /// Surface k's node (l, i, j): level l holds 2^l x 2^l nodes.
