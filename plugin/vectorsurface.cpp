@@ -441,7 +441,7 @@ public:
             } else if (!m_accuracy_source.empty()) {
                 params.default_sample_budget = DefaultSampleBudget;  // derived, not asked for
             }
-            m_shared = vecsurf::shared_tree(std::move(moved), params);
+            m_shared = vecsurf::shared_tree(std::move(moved), params, &m_tree_built);
             if (!vecsurf::SurfaceBounds::figure(surfaces, m_surface_bounds))
                 throw vecsurf::TreeError(NotFinite);
         } catch (const vecsurf::TreeError &e) {
@@ -998,6 +998,7 @@ public:
             << "  pieces = " << s.pieces << "," << std::endl
             << "  convex_caps = " << s.caps << " (holding " << s.capped_pieces << " pieces)," << std::endl
             << "  builds = " << m_builds << "," << std::endl
+            << "  tree_source = \"" << (m_tree_built ? "built" : "shared") << "\"," << std::endl
             << "  build_time = " << s.build_seconds << " s (step " << s.stage_seconds[0]
             << ", sampling " << s.stage_seconds[1] << ", extrema " << s.stage_seconds[2]
             << ", octree " << s.stage_seconds[3] << ", pieces " << s.stage_seconds[4]
@@ -1005,7 +1006,7 @@ public:
             << std::endl
             << "  tree_memory = " << s.memory_bytes + m_shared->traversal->memory_bytes()
             << " bytes (walk " << m_shared->traversal->memory_bytes() << ")," << std::endl
-            << "  tree_shared_by = " << m_shared.use_count() << "," << std::endl
+            << "  tree_shared_by = " << vecsurf::shapes_holding(m_shared) << "," << std::endl
             << "  inside_proof = " << inside_proof_string() << "," << std::endl
             << "  support_proof = " << support_proof_string() << "," << std::endl
             << "  surface_area = " << m_surface_area << "," << std::endl
@@ -1062,7 +1063,8 @@ private:
         const vecsurf::SupportProof &sp = m_shared->traversal->support_proof();
         if (!sp.active()) return "none (no cell whose tangent planes the whole figure keeps to one side of)";
         std::ostringstream o;
-        o << sp.proved_cells() << " of " << sp.cells() << " parameter cells (" << sp.build_seconds() << " s)";
+        o << sp.proved_cells() << " of " << sp.cells() << " parameter cells, " << std::setprecision(4)
+          << 100.0 * sp.proved_area() << "% of the area (" << std::setprecision(3) << sp.build_seconds() << " s)";
         return o.str();
     }
 
@@ -1172,6 +1174,7 @@ private:
     std::vector<Float> m_constants;  ///< the named constants, as mi.traverse shows them
     ScalarAffineTransform4f m_built_to_world;  ///< the to_world the tree was built for
     size_t m_builds = 0;  ///< trees built (str(shape): a BSDF edit does not rebuild)
+    bool m_tree_built = false;  ///< the last tree built for this shape, not shared
     vecsurf::Box m_surface_bounds;  ///< what bbox() reports
     typename FigureInteraction<Float, Spectrum>::Options m_options;
     bool m_traversal_only = false;  ///< every domain reports no hit (benchmarks)

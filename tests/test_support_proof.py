@@ -13,6 +13,8 @@ outline along the tangent plane) and rays spawned from hits tangent to the
 surface, a hair above or below it, and outwards and inwards.
 """
 
+import re
+
 import drjit as dr
 import numpy as np
 import pytest
@@ -152,11 +154,22 @@ def test_silhouette_rays_of_the_sphere_against_the_closed_form(variant_llvm):
     assert (~hits_sphere[clear]).mean() > 0.9
 
 
-@pytest.mark.parametrize("name, least", [("sphere", 0.7), ("ellipsoid", 0.7), ("torus", 0.4), ("star1", 0.6),
-                                         ("klein", 0.3)])
+def _area(shape) -> float:
+    """The share of the figure's area in proved cells, as str(shape) prints it."""
+    line = [s for s in str(shape).splitlines() if "support_proof" in s][0]
+    return 0.0 if "none" in line else float(re.search(r"([0-9.]+)% of the area", line).group(1)) / 100
+
+
+# The sphere's unproved area is a cap at each pole, 0.03% of the area (within 0.025
+# rad of a pole; with even rows it was 1%, 0.14 rad); the torus's inner half holds
+# the saddles
+@pytest.mark.parametrize("name, least", [("sphere", 0.999), ("ellipsoid", 0.999), ("torus", 0.55), ("star1", 0.99),
+                                         ("klein", 0.65)])
 def test_what_the_proof_covers(variant_llvm, name, least):
-    proved, cells = _cells(mi.load_dict(SHAPES[name]))
-    assert proved >= least * cells
+    shape = mi.load_dict(SHAPES[name])
+    proved, cells = _cells(shape)
+    assert proved > 0
+    assert _area(shape) >= least
 
 
 @pytest.mark.parametrize("name", ["enneper", "monkey", "helicoid"])

@@ -7,6 +7,7 @@ The truths are the closed-form sphere and torus of vecsurf.truth; the bounds
 are those of test_intersection (t within 1e-5 relative, every ray that must
 hit does)."""
 
+import gc
 import re
 
 import numpy as np
@@ -102,6 +103,23 @@ def stats(shape):
     for key in ("tree_shared_by", "build_time", "domains"):
         out[key] = float(re.search(rf"{key} = ([0-9.e+-]+)", str(shape)).group(1))
     return out
+
+
+def test_a_scene_loaded_again_finds_its_tree(variant_llvm):
+    """A shape gone, the same definition loaded again takes the kept tree
+    (tree_cache.h: the last few trees used outlive their shapes), held by
+    the new shape alone; another definition builds its own."""
+    torus = dict(TORUS, R=1.05)  # (no other test's shape holds this tree)
+    first = mi.load_dict({"type": "scene", "t": torus})
+    assert 'tree_source = "built"' in str(first.shapes()[0])
+    kept = stats(first.shapes()[0])["build_time"]
+    del first
+    gc.collect()
+    again = mi.load_dict({"type": "scene", "t": torus}).shapes()[0]
+    assert 'tree_source = "shared"' in str(again)
+    assert stats(again)["build_time"] == kept and stats(again)["tree_shared_by"] == 1
+    other = mi.load_dict(dict(TORUS, R=1.06))
+    assert 'tree_source = "built"' in str(other)
 
 
 def test_translated_copies_share_one_tree(variant_llvm):

@@ -234,10 +234,11 @@ public:
         OriginPoint *origin = nullptr;  ///< the hit the ray was spawned from, if known
     };
 
-    PreparedRay prepare(const RayD &r) const {
+    PreparedRay prepare(const RayD &r) const { return prepare(r, Vec3(1.0 / r.d.x, 1.0 / r.d.y, 1.0 / r.d.z)); }
+    PreparedRay prepare(const RayD &r, const Vec3 &inv_d) const {
         PreparedRay p;
         p.ray = r;
-        p.inv_d = Vec3(1.0 / r.d.x, 1.0 / r.d.y, 1.0 / r.d.z);
+        p.inv_d = inv_d;
         p.len_d = norm(r.d);
         // Frisvad / Duff et al.'s basis around d
         double inv_len = 1.0 / p.len_d;

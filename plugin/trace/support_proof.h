@@ -12,8 +12,9 @@
         sigma (x - F(q)) . N(q) <= 0   for every point x of it,
     a ray segment that stays strictly on the other side meets nothing. It is
     proved at build time for every q in a parameter cell C (a grid per
-    surface, 4 096 cells in all: a narrower cell is proved nearer a pole,
-    where the parameters' form is indefinite), in two parts:
+    surface, 4 096 cells in all, plus rows that narrow towards an edge
+    collapsed to a point: a cell is proved only a few of its widths from a
+    pole, where the parameters' form is indefinite), in two parts:
      - near C, on the rectangle D of the cells up to K beyond it (unwrapped;
        convex): with delta = x - q,
            N(q) . (F(x) - F(q)) = int_0^1 (1 - s) N(q) . F''(q + s delta)[delta, delta] ds
@@ -25,11 +26,11 @@
        F_u . N = F_v . N = 0): g(q) <= g(q_C) + sum_k |(x - F(C)) . N_k(C)| h_k / 2
        for x in the bounds of F(E'), both halved until it holds (twice;
        blocks of 4 x 4 and 16 x 16 cells first, as one).
-    At run time the point q is the hit the ray was spawned from when the
-    shape knows it, else the foot of the ray's origin on the first piece the
-    walk reaches (linearized, then one Gauss-Newton step on F per try); the
-    ray's stretch inside the figure's bounds is clear when its two ends are
-    above the plane by more than the rounding.
+    At run time, before any walk, the point q is the hit the ray was spawned
+    from when the shape knows it, else the foot of the ray's origin on a
+    piece whose box holds it (linearized, then one Gauss-Newton step on F
+    per try); the ray's stretch inside the figure's bounds is clear when its
+    two ends are above the plane by more than the rounding.
 */
 
 #pragma once
@@ -54,8 +55,15 @@ public:
 
     bool active() const { return m_proved > 0; }
     size_t proved_cells() const { return m_proved; }
+    /// The share of the figure's area in proved cells.
+    double proved_area() const { return m_area; }
     size_t cells() const { return m_sign.size(); }
-    uint64_t memory_bytes() const { return m_sign.size() + m_grid.size() * sizeof(Grid); }
+    uint64_t memory_bytes() const {
+        uint64_t b = m_sign.size() + m_grid.size() * sizeof(Grid);
+        for (const Grid &g : m_grid)
+            b += (g.ue.size() + g.ve.size()) * sizeof(double) + (g.ub.size() + g.vb.size()) * sizeof(uint16_t);
+        return b;
+    }
     double build_seconds() const { return m_seconds; }
 
     void build(const std::vector<Surface> &surfaces, double scale, int threads) {
@@ -63,21 +71,31 @@ public:
         m_sign.clear();
         m_grid.clear();
         m_proved = 0;
+        m_area = 0;
         m_s = &surfaces;
         m_scale = scale;
         const size_t n = surfaces.size();
         if (n == 0 || n > (size_t) MaxSurfaces) return;
         // Cells per parameter: the figure's cells shared among its surfaces
+        // (and the rows graded towards a collapsed edge)
         const int G = std::max(2, (int) std::floor(std::sqrt((double) MaxCells / (double) n)));
         size_t total = 0;
         for (const Surface &S : surfaces) {
             Grid g;
-            g.gu = g.gv = G;
-            g.du = (S.u_max - S.u_min) / G;
-            g.dv = (S.v_max - S.v_min) / G;
+            bool uniform_u, uniform_v;
+            g.ue = graded(S.u_min, S.u_max, G, S.collapsed[Surface::UMin], S.collapsed[Surface::UMax], uniform_u);
+            g.ve = graded(S.v_min, S.v_max, G, S.collapsed[Surface::VMin], S.collapsed[Surface::VMax], uniform_v);
+            g.gu = (int) g.ue.size() - 1;
+            g.gv = (int) g.ve.size() - 1;
+            g.du = (S.u_max - S.u_min) / g.gu;
+            g.dv = (S.v_max - S.v_min) / g.gv;
+            g.iu = g.gu / (S.u_max - S.u_min);
+            g.iv = g.gv / (S.v_max - S.v_min);
+            g.ub = Grid::bins_of(g.ue, uniform_u);
+            g.vb = Grid::bins_of(g.ve, uniform_v);
             g.first = (uint32_t) total;
-            total += (size_t) G * G;
-            m_grid.push_back(g);
+            total += (size_t) g.gu * g.gv;
+            m_grid.push_back(std::move(g));
         }
         // Every cell's parts (the cell now, its 2 x 2 and 4 x 4 parts when a test needs them)
         m_part.assign(total * Parts, Part());
@@ -98,6 +116,15 @@ public:
                 for (uint32_t k = b; k < e; ++k) m_sign[k] = prove(k);
             });
         }
+        // The share of the figure's area the proved cells hold (F_u x F_v at their centres)
+        double area = 0.0, proved = 0.0;
+        for (size_t k = 0; k < m_sign.size(); ++k) {
+            const Part &P = m_part[k * Parts];
+            const double a = norm(P.nc) * (P.u1 - P.u0) * (P.v1 - P.v0);
+            area += a;
+            proved += m_sign[k] != 0 ? a : 0.0;
+        }
+        m_area = area > 0.0 ? proved / area : 0.0;
         m_part = std::vector<Part>();
         m_fine.reset();
         m_second = std::vector<RectBounds2>();
@@ -113,11 +140,11 @@ public:
 
     /**
      * Does the ray miss the whole figure? `origin`: the hit it was spawned
-     * from when the shape knows it; `pc`: the first piece the walk reached.
+     * from when the shape knows it; `piece`: one whose box holds the ray's origin.
      * False when nothing is proved (the ray takes the walk).
      */
-    bool clears(const RayD &ray, const Vec3 &inv_d, const Piece &pc, OriginPoint *origin) const {
-        if (m_sign.empty()) return false;
+    bool clears(const RayD &ray, const Vec3 &inv_d, const Piece *piece, OriginPoint *origin) const {
+        if (m_sign.empty() || !(origin || piece)) return false;
         double u, v;
         uint32_t s;
         SurfacePoint at;
@@ -131,6 +158,7 @@ public:
                 evaluated = true;
             }
         } else {
+            const Piece &pc = *piece;
             // The ray must start at the piece (spawned from it)
             const Box near = Box(pc.aabb).expanded(1e-4 * m_scale);
             if (!near.contains(ray.o)) return false;
@@ -183,9 +211,9 @@ public:
     static bool foot_step(const Vec3 &w, const Vec3 &fu, const Vec3 &fv, double &u, double &v) {
         const double a = dot(fu, fu), b = dot(fu, fv), d = dot(fv, fv), det = a * d - b * b;
         if (!(det > 0.0)) return false;
-        const double x = dot(w, fu), y = dot(w, fv);
-        u += (d * x - b * y) / det;
-        v += (a * y - b * x) / det;
+        const double x = dot(w, fu), y = dot(w, fv), inv = 1.0 / det;
+        u += (d * x - b * y) * inv;
+        v += (a * y - b * x) * inv;
         return true;
     }
 
@@ -196,21 +224,73 @@ public:
         u = Surface::wrap(u, S.wrap_u, S.u_min, S.u_max);
         v = Surface::wrap(v, S.wrap_v, S.v_min, S.v_max);
         if (!(u >= S.u_min && u <= S.u_max && v >= S.v_min && v <= S.v_max)) return 0;
-        const int i = std::min(g.gu - 1, (int) ((u - S.u_min) / g.du)),
-                  j = std::min(g.gv - 1, (int) ((v - S.v_min) / g.dv));
+        const int i = g.cell_u(u, S.u_min), j = g.cell_v(v, S.v_min);
         // (u, v) in the cell's closed rectangle, as the proof has it
-        if (!(u >= S.u_min + i * g.du && u <= S.u_min + (i + 1) * g.du && v >= S.v_min + j * g.dv &&
-              v <= S.v_min + (j + 1) * g.dv))
-            return 0;
+        if (!(u >= g.ue[i] && u <= g.ue[i + 1] && v >= g.ve[j] && v <= g.ve[j + 1])) return 0;
         return m_sign[g.first + (size_t) j * g.gu + i];
     }
 
 private:
+    /// A surface's cells: the edges of its columns and rows, evenly spaced
+    /// but towards a collapsed edge (graded()).
     struct Grid {
         int gu = 0, gv = 0;
-        double du = 0, dv = 0;
+        double du = 0, dv = 0;  ///< the mean widths
+        double iu = 0, iv = 0;  ///< their inverses
+        std::vector<double> ue, ve;
+        /// Graded edges: the cell at the start of each of 4 n even bins
+        std::vector<uint16_t> ub, vb;
         uint32_t first = 0;
+        static int cell(double x, double lo, double inv, const std::vector<double> &e,
+                        const std::vector<uint16_t> &bins, int n) {
+            if (bins.empty()) return std::max(0, std::min(n - 1, (int) ((x - lo) * inv)));
+            int k = bins[std::max(0, std::min((int) bins.size() - 1, (int) ((x - lo) * (4.0 * inv))))];
+            while (k + 1 < n && x >= e[k + 1]) ++k;
+            return k;
+        }
+        int cell_u(double u, double lo) const { return cell(u, lo, iu, ue, ub, gu); }
+        int cell_v(double v, double lo) const { return cell(v, lo, iv, ve, vb, gv); }
+        static std::vector<uint16_t> bins_of(const std::vector<double> &e, bool uniform) {
+            std::vector<uint16_t> b;
+            if (uniform) return b;
+            const int n = (int) e.size() - 1;
+            const double lo = e.front(), w = (e.back() - lo) / (4.0 * n);
+            for (int k = 0, c = 0; k < 4 * n; ++k) {
+                while (c + 1 < n && e[c + 1] <= lo + k * w) ++c;
+                b.push_back((uint16_t) c);
+            }
+            return b;
+        }
     };
+
+    /* A cell is proved only a few of its widths from an edge collapsed to a
+       point (a pole: there the form N . F'' in (u, v) is not definite), so
+       towards such an edge the rows narrow with the distance to it: a row at
+       distance x is at most Grade x wide, down to the last Graded rows'
+       innermost edge. The rest are n - (the zones' share) even rows. */
+    static constexpr double Grade = 0.3;
+    static std::vector<double> graded(double lo, double hi, int n, bool fine_lo, bool fine_hi, bool &uniform) {
+        const double L = hi - lo, H = L / n, zone = H / Grade;
+        const int m = std::min(9, n / 7);  // rows of a zone beyond the innermost
+        uniform = !(fine_lo || fine_hi) || m < 1 || (fine_lo + fine_hi) * zone >= 0.5 * L;
+        std::vector<double> e;
+        if (uniform) {
+            for (int k = 0; k <= n; ++k) e.push_back(k == n ? hi : lo + L * k / n);
+            return e;
+        }
+        std::vector<double> x(1, zone);  // a zone's edges from the outer one inwards
+        for (int k = 0; k < m; ++k) x.push_back(x.back() / (1.0 + Grade));
+        x.push_back(0.0);
+        const double a = fine_lo ? lo + zone : lo, b = fine_hi ? hi - zone : hi;
+        const int mid = std::max(1, (int) std::lround((b - a) / H));
+        if (fine_lo)
+            for (size_t k = x.size(); k-- > 1;) e.push_back(lo + x[k]);
+        for (int k = 0; k < mid; ++k) e.push_back(a + (b - a) * k / mid);
+        if (fine_hi)
+            for (size_t k = 0; k + 1 < x.size(); ++k) e.push_back(hi - x[k]);
+        e.push_back(hi);
+        return e;
+    }
     /// A part of a cell: its rectangle, bounds, and (as a point q's cell)
     /// F and N at its centre, N_u, N_v over it.
     struct Part {
@@ -260,10 +340,11 @@ private:
             for (int b = 0; b < m; ++b)
                 for (int a = 0; a < m; ++a) {
                     Part &P = m_part[(size_t) k * Parts + slot++];
-                    P.u0 = S.u_min + (i + (double) a / m) * g.du;
-                    P.u1 = S.u_min + (i + (double) (a + 1) / m) * g.du;
-                    P.v0 = S.v_min + (j + (double) b / m) * g.dv;
-                    P.v1 = S.v_min + (j + (double) (b + 1) / m) * g.dv;
+                    const double wu = g.ue[i + 1] - g.ue[i], wv = g.ve[j + 1] - g.ve[j];
+                    P.u0 = a == 0 ? g.ue[i] : g.ue[i] + wu * a / m;
+                    P.u1 = a + 1 == m ? g.ue[i + 1] : g.ue[i] + wu * (a + 1) / m;
+                    P.v0 = b == 0 ? g.ve[j] : g.ve[j] + wv * b / m;
+                    P.v1 = b + 1 == m ? g.ve[j + 1] : g.ve[j] + wv * (b + 1) / m;
                     const RectBounds r = S.bound(P.u0, P.u1, P.v0, P.v1);
                     for (int x = 0; x < 3; ++x) {
                         if (!r.p[x].finite()) return false;
@@ -520,7 +601,7 @@ private:
     std::vector<BlockOf> m_block, m_super;
     std::vector<int8_t> m_sign;
     size_t m_proved = 0;
-    double m_scale = 1, m_seconds = 0;
+    double m_scale = 1, m_seconds = 0, m_area = 0;
     Box m_bounds;
 };
 

@@ -71,6 +71,26 @@ public:
                   OriginPoint *origin = nullptr, bool support = true) const {
         Hit best;
         VECSURF_COUNT(lanes);
+        if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
+            origin = nullptr;
+        Vec3 inv_d(0.0, 0.0, 0.0);  // (made once a plane or a leaf needs it)
+        bool have_inv = false;
+        /* A ray from the figure: its supporting plane before any walk, at
+           the known origin or on a piece found by the origin's position (a
+           shadow ray from a known origin asks the parity proof first) */
+        bool plane_tried = !(support && m_support.active()) || traversal_only;
+        if (!plane_tried && !(any_hit && origin)) {
+            const int32_t at = origin ? -1 : leaf_at(ray.o);
+            if (origin || at >= 0) {
+                plane_tried = true;
+                inv_d = Vec3(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
+                have_inv = true;
+                if (m_support.clears(ray, inv_d, at >= 0 ? &m_tree.pieces[m_leaves[(size_t) at].piece] : nullptr, origin)) {
+                    VECSURF_COUNT(support_proved);
+                    return best;
+                }
+            }
+        }
         Walk walk(*this, ray);
         int32_t leaf = walk.next_leaf();
         if (leaf < 0) return best;  // most rays that enter the bounds reach no leaf
@@ -78,8 +98,6 @@ public:
             while (walk.next_leaf() >= 0) { }
             return best;
         }
-        if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
-            origin = nullptr;
         if (any_hit && origin && m_inside.blocks(ray, *origin)) {
             /* A shadow ray from inside a closed surface to outside its
                bounds: blocked, where it does not matter (inside_proof.h) */
@@ -91,13 +109,14 @@ public:
             return best;
         }
         // (made here, once a leaf is reached: nothing of it is built for the rest)
-        DomainIteration::PreparedRay pr = m_iteration.prepare(ray);
-        pr.origin = origin;
-        if (support && m_support.active() && m_support.clears(ray, pr.inv_d, m_tree.pieces[m_leaves[(size_t) leaf].piece], origin)) {
+        if (!have_inv) inv_d = Vec3(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
+        if (!plane_tried && m_support.clears(ray, inv_d, &m_tree.pieces[m_leaves[(size_t) leaf].piece], origin)) {
             // A ray above a tangent plane that the whole figure keeps below (support_proof.h)
             VECSURF_COUNT(support_proved);
             return best;
         }
+        DomainIteration::PreparedRay pr = m_iteration.prepare(ray, inv_d);
+        pr.origin = origin;
         // Pieces the ray crosses at most once where that crossing is known (a
         // piece lies in several domains): nothing nearer there
         uint32_t best_piece = (uint32_t) -1;
@@ -141,6 +160,28 @@ public:
                 visit(deferred[k], false))
                 break;
         return best;
+    }
+
+    /// A leaf whose box holds p, found by descending into the first child
+    /// box that does (-1: none, or that child's children miss p).
+    int32_t leaf_at(const Vec3 &p) const {
+        if (m_root == Empty || !m_bounds.contains(p)) return -1;
+        const __m256 x = _mm256_set1_ps((float) p.x), y = _mm256_set1_ps((float) p.y), z = _mm256_set1_ps((float) p.z);
+        int32_t ref = m_root;
+        while (ref >= 0) {
+            const WideNode &n = m_nodes[(size_t) ref];
+            const __m256 in = _mm256_and_ps(
+                _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(_mm256_load_ps(n.bound[0]), x, _CMP_LE_OQ),
+                                            _mm256_cmp_ps(x, _mm256_load_ps(n.bound[3]), _CMP_LE_OQ)),
+                              _mm256_and_ps(_mm256_cmp_ps(_mm256_load_ps(n.bound[1]), y, _CMP_LE_OQ),
+                                            _mm256_cmp_ps(y, _mm256_load_ps(n.bound[4]), _CMP_LE_OQ))),
+                _mm256_and_ps(_mm256_cmp_ps(_mm256_load_ps(n.bound[2]), z, _CMP_LE_OQ),
+                              _mm256_cmp_ps(z, _mm256_load_ps(n.bound[5]), _CMP_LE_OQ)));
+            const uint32_t hit = (uint32_t) _mm256_movemask_ps(in);
+            if (!hit) return -1;
+            ref = n.child[__builtin_ctz(hit)];
+        }
+        return -1 - ref;
     }
 
     /// The ray starts within 1e-3 of the scale of p (Mitsuba spawns rays 1e-6

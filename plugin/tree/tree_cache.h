@@ -4,6 +4,8 @@
     the translation of its to_world (rays are moved by the same amount
     before the walk), so shapes that differ only by where they stand share
     the tree, its memory and its build: sixteen tori on a table build once.
+    The last few trees used outlive their shapes, so that a scene loaded
+    again (each stage of a gradient study, each test) does not build again.
 */
 
 #pragma once
@@ -11,6 +13,7 @@
 #include "tree/tree_builder.h"
 #include "trace/tree_traversal.h"
 
+#include <deque>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -66,21 +69,55 @@ inline std::string tree_key(const std::vector<Surface> &surfaces, const TreePara
     return key;
 }
 
+/// The trees last built or shared are kept this long after their last shape
+/// is gone (a scene loaded again, as a script's loop or a test suite does,
+/// finds them): at most KeepTrees of them, together at most KeepBytes.
+constexpr size_t KeepTrees = 8;
+constexpr uint64_t KeepBytes = 64ull << 20;
+
+struct TreeCache {
+    std::mutex lock;
+    std::map<std::string, std::weak_ptr<const SharedTree>> trees;
+    std::deque<std::pair<std::shared_ptr<const SharedTree>, uint64_t>> kept;  ///< newest last, with bytes
+
+    static TreeCache &instance() {
+        static TreeCache c;
+        return c;
+    }
+
+    /// t among the kept, as the newest (the oldest go past the limits).
+    void keep(const std::shared_ptr<const SharedTree> &t) {
+        for (auto it = kept.begin(); it != kept.end(); ++it)
+            if (it->first == t) {
+                kept.erase(it);
+                break;
+            }
+        kept.emplace_back(t, t->tree.memory_bytes() + t->traversal->memory_bytes());
+        uint64_t total = 0;
+        for (const auto &k : kept) total += k.second;
+        while (kept.size() > KeepTrees || (kept.size() > 1 && total > KeepBytes)) {
+            total -= kept.front().second;
+            kept.pop_front();
+        }
+    }
+};
+
 /// The shared tree for these surfaces (translation removed) and parameters:
-/// built here the first time, shared while any shape holds it.
+/// built here the first time, shared while any shape holds it (or it is
+/// among the last few used).
 inline std::shared_ptr<const SharedTree> shared_tree(std::vector<Surface> surfaces,
                                                      const TreeParameters &params,
                                                      bool *built = nullptr) {
-    static std::mutex lock;
-    static std::map<std::string, std::weak_ptr<const SharedTree>> cache;
+    TreeCache &c = TreeCache::instance();
     std::string key = tree_key(surfaces, params);
     // One build at a time: a scene loading many copies in parallel builds once
-    std::lock_guard<std::mutex> guard(lock);
-    for (auto it = cache.begin(); it != cache.end();)  // forget trees nobody holds
-        it = it->second.expired() ? cache.erase(it) : std::next(it);
-    if (auto found = cache.find(key); found != cache.end())
+    std::lock_guard<std::mutex> guard(c.lock);
+    for (auto it = c.trees.begin(); it != c.trees.end();)  // forget trees nobody holds
+        it = it->second.expired() ? c.trees.erase(it) : std::next(it);
+    if (auto found = c.trees.find(key); found != c.trees.end())
         if (auto tree = found->second.lock()) {
             if (built) *built = false;
+            c.keep(tree);
             return tree;
         }
     auto t = std::make_shared<SharedTree>();
@@ -88,9 +125,19 @@ inline std::shared_ptr<const SharedTree> shared_tree(std::vector<Surface> surfac
     t->tree = TreeBuilder(t->surfaces, params).build();
     t->iteration = std::make_unique<DomainIteration>(t->surfaces, t->tree);
     t->traversal = std::make_unique<TreeTraversal>(t->tree, *t->iteration);
-    cache[key] = t;
+    c.trees[key] = t;
+    c.keep(t);
     if (built) *built = true;
     return t;
+}
+
+/// How many shapes hold t (the cache's own hold not counted).
+inline long shapes_holding(const std::shared_ptr<const SharedTree> &t) {
+    TreeCache &c = TreeCache::instance();
+    std::lock_guard<std::mutex> guard(c.lock);
+    long n = t.use_count();
+    for (const auto &k : c.kept) n -= k.first == t;
+    return n;
 }
 
 } // namespace vecsurf
