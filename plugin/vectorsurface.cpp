@@ -213,7 +213,8 @@ meets, until no box begins before the nearest root found; a shadow ray spawned i
 closed surface (one untrimmed surface whose parameters wrap or collapse) is blocked by
 parity without a walk (``inside_proof.h``), and a ray spawned from a cell whose tangent
 planes the whole figure keeps to one side of, leaving on the other side, misses it by
-that plane after the walk's first leaf (``support_proof.h``). Direct calls
+that plane, tried before any walk (``support_proof.h``). The last 8 trees used outlive
+their shapes (64 MiB at most), so that a scene loaded again builds nothing. Direct calls
 (``shape.ray_intersect(ray)``, ``ray_test``, ``ray_intersect_preliminary``) walk the
 same tree in every variant and return the scene's hit. The ``cuda_*`` variants cannot
 trace it (see below). ``bbox()`` is the surface's own bounds (each coordinate's

@@ -265,14 +265,16 @@ private:
 
     /* A cell is proved only a few of its widths from an edge collapsed to a
        point (a pole: there the form N . F'' in (u, v) is not definite), so
-       towards such an edge the rows narrow with the distance to it: a row at
-       distance x is at most Grade x wide, down to the last Graded rows'
-       innermost edge. The rest are n - (the zones' share) even rows. */
+       towards such an edge the rows narrow with the distance to it: within
+       the zone where even rows would be too wide, a row whose near side is x
+       from the edge is Grade x wide, m + 1 rows in all (the innermost holds
+       the edge). The rest are even rows of about L / n. A coarse grid (a
+       patch's 11 x 11) keeps even rows: a zone of so few rows gains nothing. */
     static constexpr double Grade = 0.3;
     static std::vector<double> graded(double lo, double hi, int n, bool fine_lo, bool fine_hi, bool &uniform) {
         const double L = hi - lo, H = L / n, zone = H / Grade;
-        const int m = std::min(9, n / 7);  // rows of a zone beyond the innermost
-        uniform = !(fine_lo || fine_hi) || m < 1 || (fine_lo + fine_hi) * zone >= 0.5 * L;
+        const int m = std::min(9, n / 7);
+        uniform = !(fine_lo || fine_hi) || m < 3 || (fine_lo + fine_hi) * zone >= 0.5 * L;
         std::vector<double> e;
         if (uniform) {
             for (int k = 0; k <= n; ++k) e.push_back(k == n ? hi : lo + L * k / n);
