@@ -87,8 +87,6 @@ public:
             g.ve = graded(S.v_min, S.v_max, G, S.collapsed[Surface::VMin], S.collapsed[Surface::VMax], uniform_v);
             g.gu = (int) g.ue.size() - 1;
             g.gv = (int) g.ve.size() - 1;
-            g.du = (S.u_max - S.u_min) / g.gu;
-            g.dv = (S.v_max - S.v_min) / g.gv;
             g.iu = g.gu / (S.u_max - S.u_min);
             g.iv = g.gv / (S.v_max - S.v_min);
             g.ub = Grid::bins_of(g.ue, uniform_u);
@@ -235,8 +233,7 @@ private:
     /// but towards a collapsed edge (graded()).
     struct Grid {
         int gu = 0, gv = 0;
-        double du = 0, dv = 0;  ///< the mean widths
-        double iu = 0, iv = 0;  ///< their inverses
+        double iu = 0, iv = 0;  ///< cells per unit of u, v (the inverse mean widths)
         std::vector<double> ue, ve;
         /// Graded edges: the cell at the start of each of 4 n even bins
         std::vector<uint16_t> ub, vb;
