@@ -28,9 +28,10 @@
        blocks of 4 x 4 and 16 x 16 cells first, as one).
     At run time, before any walk, the point q is the hit the ray was spawned
     from when the shape knows it, else the foot of the ray's origin on a
-    piece whose box holds it (linearized, then one Gauss-Newton step on F
-    per try); the ray's stretch inside the figure's bounds is clear when its
-    two ends are above the plane by more than the rounding.
+    piece whose box holds it (two Gauss-Newton steps on the piece's Taylor
+    model, then one on F per try); the ray's stretch inside the figure's
+    bounds is clear when it starts above the plane by more than the rounding
+    and leaves the bounds (or ends) before it falls to twice that.
 */
 
 #pragma once
@@ -141,7 +142,7 @@ public:
      * from when the shape knows it; `piece`: one whose box holds the ray's origin.
      * False when nothing is proved (the ray takes the walk).
      */
-    bool clears(const RayD &ray, const Vec3 &inv_d, const Piece *piece, OriginPoint *origin) const {
+    bool clears(const RayD &ray, const Piece *piece, OriginPoint *origin) const {
         if (m_sign.empty() || !(origin || piece)) return false;
         double u, v;
         uint32_t s;
@@ -161,22 +162,31 @@ public:
             const Box near = Box(pc.aabb).expanded(1e-4 * m_scale);
             if (!near.contains(ray.o)) return false;
             s = pc.surface;
-            // The foot of o on the piece's Taylor model (no evaluation)
-            const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
+            /* The foot of o on the piece's Taylor model (no evaluation): a
+               step from the centre, then one on the model. (A third step does
+               not change what is cleared: the model's own error, up to 1e-3
+               of a sphere's radius on its pieces, is what the exact step
+               below corrects.) */
             double du = 0.0, dv = 0.0;
-            for (int it = 0; it < 3; ++it) {
-                const Vec3 fu = pc.fu + fuu * du + fuv * dv, fv = pc.fv + fuv * du + fvv * dv,
-                           p = pc.pc + pc.fu * du + pc.fv * dv + (fuu * (du * du) + fuv * (2.0 * du * dv) + fvv * (dv * dv)) * 0.5;
-                if (!foot_step(ray.o - p, fu, fv, du, dv)) return false;
-            }
+            if (!foot_step(ray.o - pc.pc, pc.fu, pc.fv, du, dv)) return false;
+            const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
+            const Vec3 fu = pc.fu + fuu * du + fuv * dv, fv = pc.fv + fuv * du + fvv * dv,
+                       p = pc.pc + pc.fu * du + pc.fv * dv + (fuu * (du * du) + fuv * (2.0 * du * dv) + fvv * (dv * dv)) * 0.5;
+            if (!foot_step(ray.o - p, fu, fv, du, dv)) return false;
             u = pc.cu() + du;
             v = pc.cv() + dv;
         }
         const Surface &S = (*m_s)[s];
-        // The ray's stretch inside the figure's bounds (the rest meets nothing)
-        double t0 = 0.0, t1 = ray.maxt;
-        clip_box(ray, inv_d, m_bounds, t0, t1);
-        if (!(t0 <= t1)) return true;
+        /* The ray's stretch inside the figure's bounds (the rest meets
+           nothing): from a spawned ray's origin, inside them, it runs to
+           where it leaves them. */
+        double t0 = 0.0;
+        const bool inside = m_bounds.contains(ray.o);
+        if (!inside) {
+            double t1 = ray.maxt;
+            clip_box(ray, Vec3(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z), m_bounds, t0, t1);
+            if (!(t0 <= t1)) return true;
+        }
         for (int step = 0; step < 3; ++step) {
             const int8_t sign = cell_sign(s, u, v);
             if (sign == 0) return false;
@@ -193,11 +203,10 @@ public:
             const double ln = norm(n);
             // Rounding of F, N at (u, v) against the diameter of the bounds
             const double margin = 1e-9 * m_scale * ln;
-            const double h0 = dot(ray.o + ray.d * t0 - at.p, n), h1 = dot(ray.o + ray.d * t1 - at.p, n);
-            if (h0 > margin && h1 > margin) return true;
+            const double nd = dot(n, ray.d), h0 = dot(ray.o + ray.d * t0 - at.p, n);
+            if (h0 > margin && above_to_the_end(ray, t0, h0, nd, margin, inside)) return true;
             /* A ray along the plane from near it: q may be off its foot,
                the plane tilted against the ray (one Gauss-Newton step) */
-            const double nd = dot(n, ray.d);
             if (nd * nd > 2.5e-3 * ln * ln * dot(ray.d, ray.d) || std::abs(h0) > 1e-3 * m_scale * ln ||
                 !foot_step(ray.o - at.p, at.fu, at.fv, u, v))
                 return false;
@@ -205,8 +214,24 @@ public:
         return false;
     }
 
+    /* Does the ray stay above the plane (h > margin) until it leaves the
+       bounds or ends? Its height h0 + (t - t0) nd falls to 2 margin at t*;
+       from inside the box, the point there outside it (or t* past maxt)
+       means it left them first: one division, not a clip by 1 / d. */
+    bool above_to_the_end(const RayD &ray, double t0, double h0, double nd, double margin, bool inside) const {
+        if (nd >= 0.0) return true;
+        const double t = t0 + (h0 - 2.0 * margin) / -nd;
+        if (!(t < ray.maxt)) return true;
+        if (!inside) {  // (rare: a ray from outside the bounds) its exit by the clip
+            double a = 0.0, b = ray.maxt;
+            clip_box(ray, Vec3(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z), m_bounds, a, b);
+            return t > b;
+        }
+        return !m_bounds.contains(ray.o + ray.d * t);
+    }
+
     /// (u, v) += the Gauss-Newton step to the foot of w = o - F along F_u, F_v.
-    static bool foot_step(const Vec3 &w, const Vec3 &fu, const Vec3 &fv, double &u, double &v) {
+    VECSURF_INLINE static bool foot_step(const Vec3 &w, const Vec3 &fu, const Vec3 &fv, double &u, double &v) {
         const double a = dot(fu, fu), b = dot(fu, fv), d = dot(fv, fv), det = a * d - b * b;
         if (!(det > 0.0)) return false;
         const double x = dot(w, fu), y = dot(w, fv), inv = 1.0 / det;

@@ -73,8 +73,6 @@ public:
         VECSURF_COUNT(lanes);
         if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
             origin = nullptr;
-        Vec3 inv_d(0.0, 0.0, 0.0);  // (made once a plane or a leaf needs it)
-        bool have_inv = false;
         /* A ray from the figure: its supporting plane before any walk, at
            the known origin or on a piece found by the origin's position (a
            shadow ray from a known origin asks the parity proof first) */
@@ -83,9 +81,7 @@ public:
             const int32_t at = origin ? -1 : leaf_at(ray.o);
             if (origin || at >= 0) {
                 plane_tried = true;
-                inv_d = Vec3(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
-                have_inv = true;
-                if (m_support.clears(ray, inv_d, at >= 0 ? &m_tree.pieces[m_leaves[(size_t) at].piece] : nullptr, origin)) {
+                if (m_support.clears(ray, at >= 0 ? &m_tree.pieces[m_leaves[(size_t) at].piece] : nullptr, origin)) {
                     VECSURF_COUNT(support_proved);
                     return best;
                 }
@@ -108,13 +104,13 @@ public:
             best.domain = m_leaves[(size_t) leaf].domain;
             return best;
         }
-        // (made here, once a leaf is reached: nothing of it is built for the rest)
-        if (!have_inv) inv_d = Vec3(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
-        if (!plane_tried && m_support.clears(ray, inv_d, &m_tree.pieces[m_leaves[(size_t) leaf].piece], origin)) {
+        if (!plane_tried && m_support.clears(ray, &m_tree.pieces[m_leaves[(size_t) leaf].piece], origin)) {
             // A ray above a tangent plane that the whole figure keeps below (support_proof.h)
             VECSURF_COUNT(support_proved);
             return best;
         }
+        // (made here, once a leaf is reached: nothing of it is built for the rest)
+        const Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
         DomainIteration::PreparedRay pr = m_iteration.prepare(ray, inv_d);
         pr.origin = origin;
         // Pieces the ray crosses at most once where that crossing is known (a
