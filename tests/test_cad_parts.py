@@ -225,7 +225,15 @@ def test_shared_edges_are_closed(parts, name):
     """Rays at points within 1e-6 (of the diagonal) of shared edges, inside
     the solid, from outside each of the two faces: all hit before the point
     (a ray from outside to a point inside crosses the boundary: through a
-    crack between the faces it would not)."""
+    crack between the faces it would not).
+
+    Half a diagonal out along a face's jittered normal is not always outside
+    a part that is not convex: a ray that goes past its point is excused only
+    where Open CASCADE's classifier puts its origin inside the solid, and then
+    it must leave the solid where a fine mesh of it does. (The importer's face
+    order, and with it the edge points the seed draws, changes from process
+    to process: Open CASCADE orders a shell's faces by address. About one
+    order in fifty drew such a ray, on the bottle.)"""
     info = parts[name]
     diag = info["diagonal"]
     rng = np.random.default_rng(7)
@@ -245,7 +253,16 @@ def test_shared_edges_are_closed(parts, name):
         missed = ok & ~hit
         assert missed.sum() == 0, f"{name}: {missed.sum()} of {ok.sum()} rays at shared edges missed"
         beyond = ok & hit & (t > 0.5 * diag + 1e-4 * diag)
-        assert beyond.sum() == 0, f"{name}: {beyond.sum()} rays at shared edges went past the edge"
+        starts_inside = np.zeros_like(beyond)
+        starts_inside[beyond] = cad_parts.occ_inside(info["shape"], o[beyond])
+        went_past = beyond & ~starts_inside
+        assert went_past.sum() == 0, f"{name}: {went_past.sum()} rays at shared edges went past the edge"
+        assert starts_inside.sum() <= 0.001 * ok.sum(), f"{name}: {starts_inside.sum()} rays start inside the solid"
+        if starts_inside.any():  # they must leave it where the mesh does
+            V, T, _ = cad_parts.reference_mesh(info["shape"], 1e-5)
+            hit_m, t_m, _, _ = trace(mesh_scene(V, T), o[starts_inside].T, d[starts_inside].T)
+            assert np.all(hit_m) and np.all(np.abs(t[starts_inside] - t_m) <= 1e-4 * diag), \
+                f"{name}: a ray from inside the solid left it at {t[starts_inside]} against the mesh's {t_m}"
 
 
 @pytest.mark.parametrize("name", PARTS)

@@ -425,6 +425,21 @@ def occ_area(shape) -> float:
     return props.Mass()
 
 
+def occ_inside(shape, points, tolerance: float = 1e-9) -> np.ndarray:
+    """Whether each point (N, 3) lies strictly inside the solid `shape`, by
+    Open CASCADE's classifier (BRepClass3d_SolidClassifier; a point on the
+    boundary, within `tolerance`, is not inside)."""
+    from OCP.BRepClass3d import BRepClass3d_SolidClassifier
+    from OCP.TopAbs import TopAbs_IN
+
+    classifier = BRepClass3d_SolidClassifier(shape)
+    out = np.zeros(len(points), dtype=bool)
+    for k, p in enumerate(np.asarray(points, dtype=float)):
+        classifier.Perform(_pnt(p), tolerance)
+        out[k] = classifier.State() == TopAbs_IN
+    return out
+
+
 def reference_mesh(step_or_shape, rel_deflection: float = 1e-3):
     """Open CASCADE's mesh of a part (BRepMesh_IncrementalMesh, linear
     deflection rel_deflection x the part's bounding-box diagonal): vertices
