@@ -167,7 +167,7 @@ def _area(shape) -> float:
                                          ("klein", 0.65)])
 def test_what_the_proof_covers(variant_llvm, name, least):
     shape = mi.load_dict(SHAPES[name])
-    proved, cells = _cells(shape)
+    proved = _cells(shape)[0]
     assert proved > 0
     assert _area(shape) >= least
 

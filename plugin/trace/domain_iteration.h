@@ -555,12 +555,7 @@ private:
         }
 
         /// F, F_u, F_v of the model (the piece's Taylor polynomial) at (u, v).
-        static SurfacePoint at(const Piece &pc, double u, double v) {
-            const double du = u - pc.cu(), dv = v - pc.cv();
-            const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
-            return { pc.pc + pc.fu * du + pc.fv * dv + (fuu * (du * du) + fuv * (2.0 * du * dv) + fvv * (dv * dv)) * 0.5,
-                     pc.fu + fuu * du + fuv * dv, pc.fv + fuv * du + fvv * dv };
-        }
+        static SurfacePoint at(const Piece &pc, double u, double v) { return pc.taylor(u - pc.cu(), v - pc.cv()); }
 
         /// Map the ray point at t to (u, v) through the linearization, then
         /// take three Newton steps on the model; kept to the rectangle, or

@@ -169,10 +169,8 @@ public:
                below corrects.) */
             double du = 0.0, dv = 0.0;
             if (!foot_step(ray.o - pc.pc, pc.fu, pc.fv, du, dv)) return false;
-            const Vec3 fuu(pc.fuu), fuv(pc.fuv), fvv(pc.fvv);
-            const Vec3 fu = pc.fu + fuu * du + fuv * dv, fv = pc.fv + fuv * du + fvv * dv,
-                       p = pc.pc + pc.fu * du + pc.fv * dv + (fuu * (du * du) + fuv * (2.0 * du * dv) + fvv * (dv * dv)) * 0.5;
-            if (!foot_step(ray.o - p, fu, fv, du, dv)) return false;
+            const SurfacePoint m = pc.taylor(du, dv);
+            if (!foot_step(ray.o - m.p, m.fu, m.fv, du, dv)) return false;
             u = pc.cu() + du;
             v = pc.cv() + dv;
         }

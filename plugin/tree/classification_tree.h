@@ -115,6 +115,12 @@ struct Piece {
     /// The rectangle's centre, the first seed
     double cu() const { return 0.5 * (u0 + u1); }
     double cv() const { return 0.5 * (v0 + v1); }
+    /// F, F_u, F_v of the Taylor model at (cu + du, cv + dv).
+    SurfacePoint taylor(double du, double dv) const {
+        const Vec3 uu(fuu), uv(fuv), vv(fvv);
+        return { pc + fu * du + fv * dv + (uu * (du * du) + uv * (2.0 * du * dv) + vv * (dv * dv)) * 0.5,
+                 fu + uu * du + uv * dv, fv + uv * du + vv * dv };
+    }
 };
 
 /// Child c (bit a set: upper half along axis a) of a box split through its centre.
