@@ -218,6 +218,7 @@ public:
        means it left them first: one division, not a clip by 1 / d. */
     bool above_to_the_end(const RayD &ray, double t0, double h0, double nd, double margin, bool inside) const {
         if (nd >= 0.0) return true;
+        if (!(h0 > 2.0 * margin)) return false;  // (t* not ahead: the test below would not hold)
         const double t = t0 + (h0 - 2.0 * margin) / -nd;
         if (!(t < ray.maxt)) return true;
         if (!inside) {  // (rare: a ray from outside the bounds) its exit by the clip
