@@ -232,8 +232,8 @@ def test_shared_edges_are_closed(parts, name):
     where Open CASCADE's classifier puts its origin inside the solid, and then
     it must leave the solid where a fine mesh of it does. (The importer's face
     order, and with it the edge points the seed draws, changes from process
-    to process: Open CASCADE orders a shell's faces by address. About one
-    order in fifty drew such a ray, on the bottle.)"""
+    to process: Open CASCADE orders a shell's faces by address. One bottle
+    in 77 built in turn drew such a ray.)"""
     info = parts[name]
     diag = info["diagonal"]
     rng = np.random.default_rng(7)
