@@ -109,7 +109,7 @@ public:
                     m_deg_v = std::max(m_deg_v, s.patch.deg_v);
                 }
             const int D = m_rational ? 4 : 3;
-            size_t points = (size_t) (m_deg_u + 1) * (m_deg_v + 1), stride = D * points;
+            size_t points = (size_t) (m_deg_u + 1) * (m_deg_v + 1), stride = control_stride();
             m_control.assign(stride * n, 0.0);
             for (size_t k = 0; k < n; ++k) {
                 double *c = m_control.data() + stride * k;
@@ -138,12 +138,15 @@ public:
         Ranges R;
         Float *f[RangeFields] = { &R.u_lo, &R.u_hi, &R.v_lo, &R.v_hi,
                                   &R.u_min, &R.v_min, &R.su, &R.sv };
-        for (size_t k = 0; k < RangeFields; ++k) {
-            if (surface_count() == 1)
-                *f[k] = m_ranges[k];
-            else
-                *f[k] = dr::gather<Float>(m_ranges_buf, surface * (uint32_t) RangeFields +
-                                                            (uint32_t) k, active);
+        if (surface_count() == 1) {
+            for (size_t k = 0; k < RangeFields; ++k) *f[k] = m_ranges[k];
+        } else if constexpr (dr::is_jit_v<Float>) {
+            // one packet load per lane (RangeFields is Dr.Jit's packet width)
+            auto r = dr::gather<dr::Array<Float, RangeFields>>(m_ranges_buf, surface, active);
+            for (size_t k = 0; k < RangeFields; ++k) *f[k] = r[k];
+        } else {
+            for (size_t k = 0; k < RangeFields; ++k)
+                *f[k] = m_ranges[(size_t) surface * RangeFields + k];
         }
         return R;
     }
@@ -254,11 +257,25 @@ public:
             using J64 = vecsurf::Jet<Float64, Order, vecsurf::DrMath<Float64>>;
             J64 o64[3];
             const int D = m_rational ? 4 : 3;
-            UInt32 base = surface * (uint32_t) (D * (m_deg_u + 1) * (m_deg_v + 1));
-            auto P = [&](int k, int a) {
-                if (surface_count() == 1)
-                    return Float64(m_control[D * k + a]);
-                return dr::gather<Float64>(m_control_buf, base + (uint32_t) (D * k + a), active);
+            const uint32_t stride = (uint32_t) control_stride();
+            // A figure of several patches: its control points in packets of
+            // eight, one load per lane each (PacketOps), not a gather per value
+            std::vector<Float64> packet;
+            if constexpr (dr::is_jit_v<Float>) {
+                if (surface_count() > 1) {
+                    UInt32 first = surface * (stride / ControlPacket);
+                    for (uint32_t j = 0; j < stride / ControlPacket; ++j) {
+                        auto c = dr::gather<dr::Array<Float64, ControlPacket>>(m_control_buf, first + j, active);
+                        for (size_t i = 0; i < ControlPacket; ++i) packet.push_back(c[i]);
+                    }
+                }
+            }
+            auto P = [&](int k, int a) -> Float64 {
+                const size_t i = (size_t) (D * k + a);
+                if constexpr (!dr::is_jit_v<Float>)
+                    return m_control[(size_t) surface * stride + i];
+                else
+                    return surface_count() == 1 ? Float64(m_control[i]) : packet[i];
             };
             vecsurf::evaluate_patch<Order, Float64>(m_deg_u, m_deg_v, m_rational, P, Float64(u),
                                                     Float64(v), o64);
@@ -431,6 +448,14 @@ private:
         si.p = dr::replace_grad(si.p, ray(t));
         si.t = dr::select(active, t, dr::Infinity<Float>);
         return si;
+    }
+
+    /// Control values per packet load (Dr.Jit's widest on LLVM), and per
+    /// surface in m_control: D (m + 1)(n + 1), rounded up to whole packets.
+    static constexpr size_t ControlPacket = 8;
+    size_t control_stride() const {
+        size_t values = (size_t) (m_rational ? 4 : 3) * (m_deg_u + 1) * (m_deg_v + 1);
+        return (values + ControlPacket - 1) / ControlPacket * ControlPacket;
     }
 
     using FloatBuffer = DynamicBuffer<Float>;
