@@ -73,11 +73,22 @@ public:
         VECSURF_COUNT(lanes);
         if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
             origin = nullptr;
+        if (any_hit && origin && !traversal_only && !m_leaves.empty() && m_inside.blocks(ray, *origin)) {
+            /* A shadow ray from inside a closed surface to outside its
+               bounds: blocked, where it does not matter (inside_proof.h).
+               The proof needs no walk: the figure is its one surface, so
+               any domain names the hit's surface */
+            VECSURF_COUNT(inside_proved);
+            best.t = 0.5 * std::min(ray.maxt, m_tree.scale);
+            best.u = best.u_unwrapped = origin->u;
+            best.v = best.v_unwrapped = origin->v;
+            best.domain = m_leaves.front().domain;
+            return best;
+        }
         /* A ray from the figure: its supporting plane before any walk, at
-           the known origin or on a piece found by the origin's position (a
-           shadow ray from a known origin asks the parity proof first) */
+           the known origin or on a piece found by the origin's position */
         bool plane_tried = !(support && m_support.active()) || traversal_only;
-        if (!plane_tried && !(any_hit && origin)) {
+        if (!plane_tried) {
             const int32_t at = origin ? -1 : leaf_at(ray.o);
             if (origin || at >= 0) {
                 plane_tried = true;
@@ -92,16 +103,6 @@ public:
         if (leaf < 0) return best;  // most rays that enter the bounds reach no leaf
         if (traversal_only) {
             while (walk.next_leaf() >= 0) { }
-            return best;
-        }
-        if (any_hit && origin && m_inside.blocks(ray, *origin)) {
-            /* A shadow ray from inside a closed surface to outside its
-               bounds: blocked, where it does not matter (inside_proof.h) */
-            VECSURF_COUNT(inside_proved);
-            best.t = 0.5 * std::min(ray.maxt, m_tree.scale);
-            best.u = best.u_unwrapped = origin->u;
-            best.v = best.v_unwrapped = origin->v;
-            best.domain = m_leaves[(size_t) leaf].domain;
             return best;
         }
         if (!plane_tried && m_support.clears(ray, &m_tree.pieces[m_leaves[(size_t) leaf].piece], origin)) {
