@@ -124,9 +124,11 @@ public:
                         c[D * q + a] = a < e.dim() ? e.control[e.dim() * q + a] : 1.0;
             }
         }
-        m_ranges_buf = dr::load<FloatBuffer>(m_ranges.data(), m_ranges.size());
-        if (m_has_patches)
-            m_control_buf = dr::load<Float64Buffer>(m_control.data(), m_control.size());
+        if constexpr (dr::is_jit_v<Float>) {  // (one ray at a time reads the vectors)
+            m_ranges_buf = dr::load<FloatBuffer>(m_ranges.data(), m_ranges.size());
+            if (m_has_patches)
+                m_control_buf = dr::load<Float64Buffer>(m_control.data(), m_control.size());
+        }
     }
 
     size_t surface_count() const { return m_surfaces->size(); }
@@ -482,7 +484,7 @@ private:
     bool m_has_singular = false;
     std::vector<float> m_ranges;
     std::vector<double> m_control;   ///< patches elevated to (m_deg_u, m_deg_v), one slot per surface
-    FloatBuffer m_ranges_buf;
+    FloatBuffer m_ranges_buf;      ///< m_ranges and m_control on the device (vector variants)
     Float64Buffer m_control_buf;
     bool m_is_patches = false;     ///< patches only (a BPT file)
     bool m_has_patches = false, m_has_expressions = false;
