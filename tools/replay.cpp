@@ -14,7 +14,7 @@
     what the callback costs, per ray.
 
         cmake -S . -B build -DVECSURF_REPLAY=ON && ninja -C build vecsurf_replay
-        build/vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt] [--dump FILE]
+        build/vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt] [--dump FILE] [--classes]
 
     With --dump FILE it also writes the rays, the walk's wide nodes, the
     leaves' pieces, the callback's t per ray (inf: no hit) and the floor's
@@ -28,6 +28,11 @@
         valgrind --tool=callgrind --toggle-collect='*replay_kind*' build/vecsurf_replay torus 1
     (each kind is replayed twice: once timed, once for the floor's seeds);
     VECSURF_KIND=k replays kind k alone, once (one kind's instructions).
+
+    The counting build with --classes prints instead where the replay's time
+    goes by what settled each ray (a proof before the walk, no leaf, leaves
+    only, Newton, a saddle's departure, a search), kind by kind, hit or miss:
+    cycles per ray (rdtsc) and each class's share of all the rays' cycles.
 */
 
 #include "tree/tree_builder.h"
@@ -44,6 +49,7 @@
 #include <string>
 #include <unordered_set>
 #include <tuple>
+#include <x86intrin.h>
 
 using namespace vecsurf;
 
@@ -181,6 +187,46 @@ __attribute__((noinline)) std::pair<size_t, size_t> replay_kind(const TreeTraver
                                                                int kind) {
     return replay(tr, rays, kind);
 }
+
+#if defined(VECSURF_COUNTERS)
+/// What settled a ray, by the counters it moved (the costliest that applies).
+enum RayClass { ProvedFirst, NoLeaf, LeavesOnly, Newton, Departure, Search, Classes };
+const char *class_names[] = { "proved before the walk", "no leaf", "leaves, no Newton", "Newton",
+                              "saddle's departure", "search" };
+
+/// --classes: each ray once more (after one replay to warm the caches),
+/// timed alone by the time-stamp counter and put in its class.
+void replay_classes(const TreeTraversal &tr, const std::vector<Ray> &rays) {
+    double cycles[Kinds][2][Classes] = {}, all = 0;
+    size_t count[Kinds][2][Classes] = {};
+    for (int pass = 0; pass < 2; ++pass)
+        for (const Ray &q : rays) {
+            if (q.first) q.origin->evaluated = false;
+            const Counters c0 = counters;
+            const uint64_t t0 = __rdtsc();
+            const bool hit = tr.intersect(q.ray, q.any_hit, false, q.origin).valid();
+            const uint64_t t1 = __rdtsc();
+            if (pass == 0) continue;
+            const Counters &c = counters;
+            const int k = c.searches > c0.searches                                             ? Search
+                          : c.departed > c0.departed                                           ? Departure
+                          : c.newton > c0.newton                                               ? Newton
+                          : c.leaves > c0.leaves                                               ? LeavesOnly
+                          : c.support_proved > c0.support_proved || c.inside_proved > c0.inside_proved ? ProvedFirst
+                                                                                               : NoLeaf;
+            cycles[q.kind][hit][k] += double(t1 - t0);
+            ++count[q.kind][hit][k];
+            all += double(t1 - t0);
+        }
+    printf("%-18s %-4s %-22s %7s %9s %6s\n", "kind", "", "settled by", "rays", "cycles", "share");
+    for (int kind = 0; kind < Kinds; ++kind)
+        for (int hit = 0; hit < 2; ++hit)
+            for (int k = 0; k < Classes; ++k)
+                if (count[kind][hit][k])
+                    printf("%-18s %-4s %-22s %7zu %9.0f %6.3f\n", kinds[kind], hit ? "hit" : "miss", class_names[k],
+                           count[kind][hit][k], cycles[kind][hit][k] / count[kind][hit][k], cycles[kind][hit][k] / all);
+}
+#endif
 
 /// Rays tangent to the figure at uniformly random parameter points, in a
 /// random direction of the tangent plane, moved off the surface along the
@@ -368,6 +414,18 @@ __attribute__((noinline)) size_t newton_floor(const ClosedForm &F, const std::ve
 
 int main(int argc, char **argv) {
     const char *dump_path = nullptr;  // --dump FILE, anywhere on the line
+    bool classes = false;             // --classes, anywhere on the line
+    for (int i = 1; i < argc; ++i)
+        if (!strcmp(argv[i], "--classes")) {
+            classes = true;
+            for (int j = i; j + 1 <= argc; ++j) argv[j] = argv[j + 1];
+            --argc;
+#if !defined(VECSURF_COUNTERS)
+            fprintf(stderr, "--classes needs the counting build (cmake -DVECSURF_REPLAY_COUNTERS=ON)\n");
+            return 2;
+#endif
+            break;
+        }
     for (int i = 1; i + 1 < argc; ++i)
         if (!strcmp(argv[i], "--dump")) {
             dump_path = argv[i + 1];
@@ -394,7 +452,7 @@ int main(int argc, char **argv) {
             S.push_back(q);
         }
     } else {
-        fprintf(stderr, "usage: vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt] [--dump FILE]\n");
+        fprintf(stderr, "usage: vecsurf_replay torus|sphere|teapot [repeats] [teapot.bpt] [--dump FILE] [--classes]\n");
         return 2;
     }
     Vec3 lo, hi;
@@ -452,6 +510,12 @@ int main(int argc, char **argv) {
 #endif
         return med;
     };
+#if defined(VECSURF_COUNTERS)
+    if (classes) {
+        replay_classes(tr, rays);
+        return 0;
+    }
+#endif
     double total = 0;
     const int only_kind = getenv("VECSURF_KIND") ? atoi(getenv("VECSURF_KIND")) : -1;
     for (int k = 0; k < Kinds; ++k)
