@@ -219,7 +219,9 @@ struct RectCertificate {
      *   - in the tangent plane: s = (A J D)^-1 A (w + t d - R), A = D^-1 J^+,
      *     w = o - F(p): rho <= alpha + beta t + gamma rho^2, so rho <= k (alpha
      *     + beta t) while the other branch of that quadratic lies beyond rho_max;
-     *   - along the normal n: t |n . d| <= |n . w| + lambda rho + kappa rho^2.
+     *   - along the normal n: t |n . d| <= -sigma n . w + lambda rho + kappa rho^2,
+     *     sigma the sign of n . d (an origin above the plane on the ray's side
+     *     helps).
      * Both hold only if f(t) = nu + lambda k c + kappa k^2 c^2 - t |n . d| >= 0,
      * c = alpha + beta t: f is convex, so f(t0) < 0 and f(t1) < 0 leave no
      * root in [t0, t1]. F, F_u, F_v at p: e; rho_max, rem as above.
@@ -260,7 +262,12 @@ struct RectCertificate {
                              dot(an, rem) * Round;
         const double lambda = (std::abs(dot(n, fu)) * hu + std::abs(dot(n, fv)) * hv) * (1 + Round) +
                               Round * sn * (norm(fu) * hu + norm(fv) * hv);
-        const double nu = (std::abs(dot(n, w)) + sn * slack) * (1 + Round) + Round * sn * norm(w);
+        /* The normal component, on the side the ray goes (sigma = sign n . d):
+           sigma n . w + t |n . d| = sigma n . (J Delta + R), so an origin
+           above the plane on that side (as Mitsuba spawns it) counts against
+           a root */
+        const double nw = dot(n, w) * (dot(n, d) < 0.0 ? -1.0 : 1.0);
+        const double nu = -nw + std::abs(nw) * Round + sn * slack * (1 + Round) + Round * sn * norm(w);
         auto f = [&](double t) {
             const double cc = (alpha + beta * t) * k;
             return nu + lambda * cc + kappa * cc * cc - t * nd;
