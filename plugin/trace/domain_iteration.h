@@ -46,7 +46,8 @@ struct Counters {
              deferred_into = 0,  ///< shadow rays' origin pieces left for later: the ray goes into their bend
              origin_known = 0,   ///< origins' tangent planes at the hit the ray was spawned from
              inside_proved = 0,  ///< shadow rays blocked by parity from inside a closed surface
-             support_proved = 0;  ///< rays shown to miss by a supporting tangent plane
+             support_proved = 0,  ///< rays shown to miss by a supporting tangent plane
+             arrived = 0;         ///< Newton's roots on saddles proved nearest by the ray run back from them
 };
 inline Counters counters;
 #define VECSURF_COUNT(x) (++vecsurf::counters.x)
@@ -458,6 +459,10 @@ private:
             VECSURF_COUNT(departed);
             return h.answer();
         }
+        if (st.root && in_rect(pc, st.u, st.v) && pc.twice_differentiable && arrived(pr, pc, st, box_t, pa)) {
+            VECSURF_COUNT(arrived);
+            return take_crossing(h, st, pc, ray).answer();
+        }
 
         if (defer) {
             h.deferred = true;
@@ -847,19 +852,45 @@ private:
     /// against its curvature along the ray (RectCertificate::departure).
     bool departed(const PreparedRay &pr, const Piece &pc, const Outcome &st, const Range &box_t) const {
         if (!st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
+        const double t1 = std::min(box_t.hi, pr.ray.maxt);
+        if (!(t1 >= pr.origin_zone)) return true;  // nothing of the piece in range
+        return departs(pc, pr.ray.o, pr.ray.d, st, 1e-12 * m_tree.scale, pr.origin_zone, t1);
+    }
+
+    /// RectCertificate::departure over the piece for the ray o + t d that
+    /// starts near F at `at`, a point of the piece: no root with t in [t0, t1].
+    bool departs(const Piece &pc, const Vec3 &o, const Vec3 &d, const Outcome &at, double slack, double t0,
+                 double t1) const {
         const Surface &S = m_s[pc.surface];
         const double hu = 0.5 * (pc.u1 - pc.u0), hv = 0.5 * (pc.v1 - pc.v0);
         double eu, ev;
-        edge_tolerance(S, st.last, eu, ev);
-        const double rho = std::max((std::max(st.last_u - pc.u0, pc.u1 - st.last_u) + eu) / hu,
-                                    (std::max(st.last_v - pc.v0, pc.v1 - st.last_v) + ev) / hv);
+        edge_tolerance(S, at.last, eu, ev);
+        const double rho = std::max((std::max(at.last_u - pc.u0, pc.u1 - at.last_u) + eu) / hu,
+                                    (std::max(at.last_v - pc.v0, pc.v1 - at.last_v) + ev) / hv);
         Vec3 muu, muv, mvv;
         second_magnitudes(pc, muu, muv, mvv);
         const Vec3 rem = (muu * (hu * hu) + muv * (2.0 * hu * hv) + mvv * (hv * hv)) * (0.5 * (1 + 1e-12));
-        const double t1 = std::min(box_t.hi, pr.ray.maxt);
-        if (!(t1 >= pr.origin_zone)) return true;  // nothing of the piece in range
-        return RectCertificate::departure(pr.ray.o, pr.ray.d, st.last, hu, hv, rho, rem, &pc.uu_lo,
-                                          1e-12 * m_tree.scale, pr.origin_zone, t1);
+        return RectCertificate::departure(o, d, at.last, hu, hv, rho, rem, &pc.uu_lo, slack, t0, t1);
+    }
+
+    /**
+     * Newton's root on a piece that no plane settles (a saddle) is the
+     * piece's nearest when the ray, run back from the root, departs from the
+     * piece (RectCertificate::departure, t reversed) over the stretch before
+     * it: from where the ray enters the piece's box, or leaves the origin
+     * zone of a ray spawned from the piece, to a separation short of the root.
+     */
+    bool arrived(const PreparedRay &pr, const Piece &pc, const Outcome &st, const Range &box_t, double pa) const {
+        if (!st.evaluated || !in_rect(pc, st.last_u, st.last_v)) return false;
+        const RayD &ray = pr.ray;
+        const double start = std::max(box_t.lo, pa <= pr.origin_zone ? pr.origin_zone : 0.0), t1 = st.t - start;
+        if (!(t1 > pr.separation)) return false;
+        const Vec3 o = ray.o + ray.d * st.t;
+        // (the root's point on the ray carries the rounding of o + t d)
+        const double slack = 1e-12 * m_tree.scale +
+                             1e-15 * (std::abs(ray.o.x) + std::abs(ray.o.y) + std::abs(ray.o.z) +
+                                      (std::abs(ray.d.x) + std::abs(ray.d.y) + std::abs(ray.d.z)) * std::abs(st.t));
+        return departs(pc, o, ray.d * -1.0, st, slack, pr.separation, t1);
     }
 
     /// What is known of F over X = [mu +- hu] x [mv +- hv] of piece pc
