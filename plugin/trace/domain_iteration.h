@@ -888,8 +888,7 @@ private:
         const Vec3 o = ray.o + ray.d * st.t;
         // (the root's point on the ray carries the rounding of o + t d)
         const double slack = 1e-12 * m_tree.scale +
-                             1e-15 * (std::abs(ray.o.x) + std::abs(ray.o.y) + std::abs(ray.o.z) +
-                                      (std::abs(ray.d.x) + std::abs(ray.d.y) + std::abs(ray.d.z)) * std::abs(st.t));
+                             1e-15 * (RectCertificate::l1(ray.o) + RectCertificate::l1(ray.d) * std::abs(st.t));
         return departs(pc, o, ray.d * -1.0, st, slack, pr.separation, t1);
     }
 
