@@ -116,7 +116,8 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
         OriginPoint *origin = nullptr;
         for (int depth = 0; depth < 3; ++depth) {
             rays.push_back({ depth == 0 ? 0 : (from == 1 ? 1 : 2), false, { o, d, 1e30 }, origin });
-            Hit h = tr.intersect(rays.back().ray, false);
+            RootPoint root;
+            Hit h = tr.intersect(rays.back().ray, false, false, nullptr, true, &root);
             const size_t spawned = rays.size();  // the rays from here on start at this hit
             double t_floor = d.z < 0 ? (-1.05 - o.z) / d.z : 1e30;
             if (t_floor < 0 || std::abs(o.x + t_floor * d.x) > 5 || std::abs(o.y + t_floor * d.y) > 5) t_floor = 1e30;
@@ -132,7 +133,7 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
                 if (use_origins) {
                     origins.emplace_back();
                     origin = &origins.back();
-                    tr.remember(rays.back().ray, h, *origin);
+                    tr.remember(rays.back().ray, h, *origin, &root);
                 }
             } else if (t_floor < 1e30) {
                 p = o + d * t_floor;
@@ -172,10 +173,11 @@ std::vector<Ray> trace_rays(const std::vector<Surface> &S, const Tree &T, const 
 inline __attribute__((always_inline)) std::pair<size_t, size_t> replay(const TreeTraversal &tr,
                                                                       const std::vector<Ray> &rays, int kind) {
     size_t n = 0, hits = 0;
+    RootPoint root;  // (as the plugin's lanes keep it: the spawned rays' origins below were kept so)
     for (const Ray &q : rays)
         if (q.kind == kind) {
-            if (q.first) q.origin->evaluated = false;
-            hits += tr.intersect(q.ray, q.any_hit, false, q.origin).valid();
+            if (q.first && !q.origin->from_root) q.origin->evaluated = false;
+            hits += tr.intersect(q.ray, q.any_hit, false, q.origin, true, q.any_hit ? nullptr : &root).valid();
             ++n;
         }
     return { n, hits };
@@ -199,12 +201,13 @@ const char *class_names[] = { "proved before the walk", "no leaf", "leaves, no N
 void replay_classes(const TreeTraversal &tr, const std::vector<Ray> &rays) {
     double cycles[Kinds][2][Classes] = {}, all = 0;
     size_t count[Kinds][2][Classes] = {};
+    RootPoint root;
     for (int pass = 0; pass < 2; ++pass)
         for (const Ray &q : rays) {
-            if (q.first) q.origin->evaluated = false;
+            if (q.first && !q.origin->from_root) q.origin->evaluated = false;
             const Counters c0 = counters;
             const uint64_t t0 = __rdtsc();
-            const bool hit = tr.intersect(q.ray, q.any_hit, false, q.origin).valid();
+            const bool hit = tr.intersect(q.ray, q.any_hit, false, q.origin, true, q.any_hit ? nullptr : &root).valid();
             const uint64_t t1 = __rdtsc();
             if (pass == 0) continue;
             const Counters &c = counters;

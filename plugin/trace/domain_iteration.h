@@ -109,6 +109,17 @@ struct OriginPoint {
     Vec3 p;                   ///< o + t d of the hit, to know a ray starting there
     SurfacePoint at;          ///< F at (u, v) once `evaluated`
     bool evaluated = false;
+    bool from_root = false;   ///< `at` is the hit's own Newton point (RootPoint): nothing to evaluate
+};
+
+/// The point Newton last evaluated on its way to the nearest root it found
+/// for a ray (within its final step, 1e-5 of the tree's size, of the root),
+/// kept for the rays spawned at that root: F, F_u, F_v at a point of the
+/// piece is all their proofs ask of the origin, so it costs no evaluation.
+struct RootPoint {
+    double t = std::numeric_limits<double>::infinity();  ///< the root's t: which hit it belongs to
+    double u = 0.0, v = 0.0;
+    SurfacePoint at;
 };
 
 /// Ray against box (a Box, or a Boxf for rays in single precision): narrows
@@ -233,6 +244,7 @@ public:
         double origin_zone; ///< a root nearer than this along the ray is the origin's own surface
         mutable PassedCaps caps;
         OriginPoint *origin = nullptr;  ///< the hit the ray was spawned from, if known
+        RootPoint *root_point = nullptr; ///< where to keep Newton's point at the nearest root (none: a shadow ray)
     };
 
     PreparedRay prepare(const RayD &r) const { return prepare(r, Vec3(1.0 / r.d.x, 1.0 / r.d.y, 1.0 / r.d.z)); }
@@ -1354,6 +1366,7 @@ private:
         }
         double t = dot(p - r.o, r.d) * pr.inv_dd;
         bool in_range = t >= 0.0 && t <= r.maxt, in_box = contains(box, p, 0.0);
+        if (in_range && pr.root_point && t < pr.root_point->t) *pr.root_point = { t, last_u, last_v, last };
         if (!in_range) VECSURF_COUNT(beyond);
         else if (!in_box) VECSURF_COUNT(outside);
         o.elsewhere = !(in_range && in_box);

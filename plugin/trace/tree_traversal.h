@@ -66,10 +66,12 @@ public:
     /// `origin`: the last hit (remember()) of the ray's caller, used when
     /// the ray starts there (a ray spawned from it). `support`: let the
     /// supporting planes answer (support_proof.h; off for the tests'
-    /// reference).
+    /// reference). `root`: where Newton's point at the nearest root is kept
+    /// for remember().
     Hit intersect(const RayD &ray, bool any_hit, bool traversal_only = false,
-                  OriginPoint *origin = nullptr, bool support = true) const {
+                  OriginPoint *origin = nullptr, bool support = true, RootPoint *root = nullptr) const {
         Hit best;
+        if (root) root->t = std::numeric_limits<double>::infinity();
         VECSURF_COUNT(lanes);
         if (origin && !(origin->surface != OriginPoint::None && starts_at(ray, origin->p)))
             origin = nullptr;
@@ -114,6 +116,7 @@ public:
         const Vec3 inv_d(1.0 / ray.d.x, 1.0 / ray.d.y, 1.0 / ray.d.z);
         DomainIteration::PreparedRay pr = m_iteration.prepare(ray, inv_d);
         pr.origin = origin;
+        pr.root_point = root;
         // Pieces the ray crosses at most once where that crossing is known (a
         // piece lies in several domains): nothing nearer there
         uint32_t best_piece = (uint32_t) -1;
@@ -188,13 +191,21 @@ public:
         return dot(w, w) <= 1e-6 * m_tree.scale * m_tree.scale;
     }
 
-    /// Keep a hit of `ray` as the origin of the rays spawned from it.
-    void remember(const RayD &ray, const Hit &h, OriginPoint &o) const {
+    /// Keep a hit of `ray` as the origin of the rays spawned from it, with
+    /// F at Newton's last point when `root` (intersect()) holds the hit's.
+    void remember(const RayD &ray, const Hit &h, OriginPoint &o, const RootPoint *root = nullptr) const {
         o.surface = m_tree.domains[h.domain].surface;
-        o.u = h.u_unwrapped;
-        o.v = h.v_unwrapped;
         o.p = ray.o + ray.d * h.t;
-        o.evaluated = false;
+        o.from_root = root && root->t == h.t;
+        o.evaluated = o.from_root;
+        if (o.from_root) {
+            o.u = root->u;
+            o.v = root->v;
+            o.at = root->at;
+        } else {
+            o.u = h.u_unwrapped;
+            o.v = h.v_unwrapped;
+        }
     }
 
     /// Pieces a shadow ray may leave for later (more are settled at once)
@@ -483,10 +494,10 @@ public:
                   bool support = true) {
         i %= Lanes;
         OriginPoint *o = m_owner[i] == walk.serial() ? &m_at[i] : nullptr;
-        Hit h = walk.intersect(ray, any_hit, traversal_only, o, support);
+        Hit h = walk.intersect(ray, any_hit, traversal_only, o, support, any_hit ? nullptr : &m_root);
         if (!any_hit && h.valid()) {
             m_owner[i] = walk.serial();
-            walk.remember(ray, h, m_at[i]);
+            walk.remember(ray, h, m_at[i], &m_root);
         }
         return h;
     }
@@ -494,6 +505,7 @@ public:
 private:
     uint64_t m_owner[Lanes] = {};
     OriginPoint m_at[Lanes];
+    RootPoint m_root;  ///< the last ray's (scratch)
 };
 
 } // namespace vecsurf
