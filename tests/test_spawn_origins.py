@@ -1,7 +1,8 @@
 """Rays spawned where the shape's last hit lies (`spawn_origins`,
 OriginLanes in plugin/trace/tree_traversal.h): each thread keeps the last hit
 of every lane of its ray packets, and the shadow rays and bounces that a
-path spawns there start from F evaluated once at that hit.
+path spawns there start from F at that hit: Newton's last point there
+(RootPoint), or F evaluated once.
 
 A path is traced as Mitsuba's frame kernel traces it: the camera ray, a
 shadow ray and a bounce from its hit, and a second bounce from the bounce's

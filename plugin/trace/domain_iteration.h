@@ -100,7 +100,8 @@ struct Hit {
 /// Where the shape's last hit lies, for the rays Mitsuba spawns there (a
 /// shadow ray, a bounce): the point of F that the iteration found, so that
 /// their origin's tangent plane needs neither the model's seed nor an
-/// evaluation per ray: F is evaluated there once (`evaluated`) for all of them.
+/// evaluation per ray: F there is Newton's last point at the hit (RootPoint),
+/// or else evaluated once (`evaluated`) for all of them.
 /// Any evaluated point of a piece serves its proofs; this one is the best.
 struct OriginPoint {
     static constexpr uint32_t None = (uint32_t) -1;
