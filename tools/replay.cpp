@@ -176,7 +176,7 @@ inline __attribute__((always_inline)) std::pair<size_t, size_t> replay(const Tre
     RootPoint root;  // (as the plugin's lanes keep it: the spawned rays' origins below were kept so)
     for (const Ray &q : rays)
         if (q.kind == kind) {
-            if (q.first && !q.origin->from_root) q.origin->evaluated = false;
+            if (q.first) q.origin->evaluated = false;
             hits += tr.intersect(q.ray, q.any_hit, false, q.origin, true, q.any_hit ? nullptr : &root).valid();
             ++n;
         }
@@ -204,7 +204,7 @@ void replay_classes(const TreeTraversal &tr, const std::vector<Ray> &rays) {
     RootPoint root;
     for (int pass = 0; pass < 2; ++pass)
         for (const Ray &q : rays) {
-            if (q.first && !q.origin->from_root) q.origin->evaluated = false;
+            if (q.first) q.origin->evaluated = false;
             const Counters c0 = counters;
             const uint64_t t0 = __rdtsc();
             const bool hit = tr.intersect(q.ray, q.any_hit, false, q.origin, true, q.any_hit ? nullptr : &root).valid();
@@ -469,11 +469,13 @@ int main(int argc, char **argv) {
     std::deque<OriginPoint> origins;
     std::vector<Ray> rays = trace_rays(S, T, tr, 60000, origins);
     {
-        // Each replay of every kind evaluates F once per origin, as a frame does
+        /* Each replay of every kind evaluates F once per origin, as a frame
+           does, unless the hit kept Newton's point there (RootPoint: the
+           origin is evaluated already) */
         std::unordered_set<const OriginPoint *> seen;
         for (int k = 0; k < Kinds; ++k)
             for (Ray &q : rays)
-                if (q.kind == k && q.origin) q.first = seen.insert(q.origin).second;
+                if (q.kind == k && q.origin) q.first = seen.insert(q.origin).second && !q.origin->evaluated;
     }
     printf("%s: %zu rays, tree %lu bytes; median of %d replays, ns per ray\n", which.c_str(), rays.size(),
            (unsigned long) T.memory_bytes(), repeats);

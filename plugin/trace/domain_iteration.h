@@ -110,7 +110,6 @@ struct OriginPoint {
     Vec3 p;                   ///< o + t d of the hit, to know a ray starting there
     SurfacePoint at;          ///< F at (u, v) once `evaluated`
     bool evaluated = false;
-    bool from_root = false;   ///< `at` is the hit's own Newton point (RootPoint): nothing to evaluate
 };
 
 /// The point Newton last evaluated on its way to the nearest root it found

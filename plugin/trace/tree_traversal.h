@@ -196,9 +196,8 @@ public:
     void remember(const RayD &ray, const Hit &h, OriginPoint &o, const RootPoint *root = nullptr) const {
         o.surface = m_tree.domains[h.domain].surface;
         o.p = ray.o + ray.d * h.t;
-        o.from_root = root && root->t == h.t;
-        o.evaluated = o.from_root;
-        if (o.from_root) {
+        o.evaluated = root && root->t == h.t;
+        if (o.evaluated) {
             o.u = root->u;
             o.v = root->v;
             o.at = root->at;
