@@ -14,6 +14,7 @@ says so (tools/gradient_case.py).
 """
 
 import argparse
+import gc
 import time
 
 import drjit as dr
@@ -118,6 +119,10 @@ def backward(kind, res, spp, name, guiding, seed, seed_spp):
 
 
 def forward(kind, res, spp, name, guiding, seed, seed_spp):
+    # An earlier call's scene lives on in reference cycles until collected,
+    # and its attached variables are edges that mi.render's forward pass
+    # meets outside its dr.isolate_grad() scope (a RuntimeError)
+    gc.collect()
     sc, it, theta, params = attached(kind, res, name, guiding, seed_spp)
     # through mi.render's custom op (render_forward after dr.forward(theta,
     # ClearEdges), as the suite calls it, fails here on an edge outside its
