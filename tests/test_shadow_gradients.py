@@ -62,7 +62,8 @@ def test_occluder_shadow_gradient_matches_central_differences(integrator, centra
     assert err["vector"] < err["builtin"] + 0.2, (out, central)
 
 
-def test_occluder_shadow_gradient_forward_matches_central_differences(central):
+@pytest.mark.parametrize("integrator", ["direct_projective"] + (["prb_projective"] if FULL else []))
+def test_occluder_shadow_gradient_forward_matches_central_differences(integrator, central):
     """The same derivative in forward mode (`mi.render`, then `dr.forward`):
     the vector occluder's error against central differences at most the
     built-in sphere's plus 0.2, and under 0.3. Measured at 16 px (seed 0):
@@ -72,7 +73,7 @@ def test_occluder_shadow_gradient_forward_matches_central_differences(central):
     mi.set_variant("llvm_ad_rgb")
     sg.X_SLICES = X_SLICES
     spp = 1024 if FULL else 128
-    out = {k: float(sg.forward(k, RES, spp, "direct_projective", "octree", 0, SEED_SPP).mean())
+    out = {k: float(sg.forward(k, RES, spp, integrator, "octree", 0, SEED_SPP).mean())
            for k in ("builtin", "vector")}
     err = {k: abs(v / central - 1) for k, v in out.items()}
     assert err["vector"] < 0.3, f"vector {out['vector']:.5f}, central {central:.5f}"
