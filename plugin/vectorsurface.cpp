@@ -1188,3 +1188,9 @@ private:
 
 MI_EXPORT_PLUGIN(VectorSurface)
 NAMESPACE_END(mitsuba)
+
+/// The formulas' sine and cosine (vecsurf::sincos_fma, which the compiled
+/// formula spells the same) for tests/test_compiled_formula.py, through ctypes.
+extern "C" __attribute__((visibility("default"))) void vecsurf_sincos(double x, double *s, double *c) {
+    vecsurf::sincos_fma(x, *s, *c);
+}

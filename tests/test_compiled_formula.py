@@ -75,6 +75,39 @@ def test_interpreter_on_request_gives_the_same_hits(variant_llvm):
     assert np.abs(hz_i - hz_c).max() < 1e-6 and np.abs(uv_i - uv_c).max() < 1e-6
 
 
+def test_sine_and_cosine_within_two_ulp_of_libm(variant_llvm):
+    """The formulas' sin and cos (vecsurf::sincos_fma, written out the same in
+    the compiled code) on 100 000 random arguments in each of three ranges,
+    against Python's math (libm): at most 2 ulp apart (measured 1.0). An
+    argument that is not finite, or too large to hold an angle (|x| >= 2^52),
+    gives NaN, which the iteration treats as no point."""
+    import ctypes
+    import math
+    import random
+
+    import vecsurf
+    lib = ctypes.CDLL(str(vecsurf.plugin_path("vectorsurface")))
+    f = lib.vecsurf_sincos
+    f.argtypes = [ctypes.c_double, ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double)]
+    f.restype = None
+    s, c = ctypes.c_double(), ctypes.c_double()
+    rng = random.Random(5)
+    for width in (1.0, 10.0, 1e4):
+        worst = 0.0
+        for _ in range(100_000):
+            x = rng.uniform(-width, width)
+            f(x, ctypes.byref(s), ctypes.byref(c))
+            for got, ref in ((s.value, math.sin(x)), (c.value, math.cos(x))):
+                worst = max(worst, abs(got - ref) / math.ulp(ref))
+        assert worst <= 2.0, (width, worst)
+    for x in (0.0, math.pi / 2, -math.pi):
+        f(x, ctypes.byref(s), ctypes.byref(c))
+        assert abs(s.value - math.sin(x)) <= 1e-16 and abs(c.value - math.cos(x)) <= 1e-16
+    for x in (float("inf"), float("-inf"), float("nan"), 2.0**52, -1e300):
+        f(x, ctypes.byref(s), ctypes.byref(c))
+        assert math.isnan(s.value) and math.isnan(c.value), x
+
+
 def test_a_changed_constant_reaches_the_compiled_code(variant_llvm):
     """The compiled code reads the constants when it runs: an edit through
     mi.traverse moves the hits without compiling again."""

@@ -7,10 +7,11 @@
     first-order evaluation, with the placement by to_world, is written out as
     one straight-line LLVM IR function (derivatives known to be zero or one
     folded away) and compiled by the LLVM that Dr.Jit itself loads, through
-    LLVM's C API (opened at run time: nothing to link, no headers). The
-    transcendental functions call the interpreter's own, so the two agree to
-    rounding; each compiled formula is checked against the interpreter before
-    it is used. Without an LLVM >= 16 the interpreter stays.
+    LLVM's C API (opened at run time: nothing to link, no headers). Sine and
+    cosine are written out in the interpreter's own steps (sincos_fma), the
+    other transcendental functions call the interpreter's, so the two agree
+    to rounding; each compiled formula is checked against the interpreter
+    before it is used. Without an LLVM >= 16 the interpreter stays.
 */
 
 #pragma once
@@ -22,19 +23,14 @@
 #include <cstdlib>
 #include <cstring>
 #include <dlfcn.h>
+#include <limits>
 #include <link.h>
 #include <mutex>
 #include <string>
 #include <unordered_map>
+#include <utility>
 
 namespace vecsurf {
-
-namespace formula_math {
-// Compiled formulas call the interpreter's functions (ScalarMath's, by
-// address); sincos returns its pair in registers here
-struct SinCos { double s, c; };
-inline SinCos sincos(double x) { SinCos r; ScalarMath::sincos(x, r.s, r.c); return r; }
-} // namespace formula_math
 
 /**
  * The program's first-order jet evaluation as the text of an LLVM IR
@@ -64,12 +60,57 @@ public:
         }
         return "declare double @llvm.sqrt.f64(double)\n"
                "declare double @llvm.fabs.f64(double)\n"
+               "declare double @llvm.fma.f64(double, double, double)\n"
+               "declare i64 @llvm.fptosi.sat.i64.f64(double)\n"
                "define void @F(double %u, double %v, ptr noalias %params, ptr noalias %m, "
                "ptr noalias %out) nounwind {\n" +
                body + "  ret void\n}\n";
     }
 
 private:
+    /// sin and cos of x by sincos_fma's steps (expression.h), written out
+    /// here (no call, no pass of LLVM's to inline one), so that the compiled
+    /// formula's values are the interpreter's bit for bit.
+    std::pair<std::string, std::string> sincos(const std::string &x) {
+        auto fma = [&](const std::string &a, const std::string &b, const std::string &c) {
+            return emit("call double @llvm.fma.f64(double " + a + ", double " + b + ", double " + c + ")");
+        };
+        const std::string xa = intrinsic("fabs", x), q = emit("fmul double " + xa + ", " + num(0x1.45f306dc9c883p+0));
+        const std::string j0 = emit("call i64 @llvm.fptosi.sat.i64.f64(double " + q + ")");
+        const std::string j = emit("and i64 " + emit("add i64 " + j0 + ", 1") + ", -2");
+        const std::string ny = emit("fneg double " + emit("sitofp i64 " + j + " to double"));
+        const std::string r = fma(ny, num(0x1.1a62633145c07p-55), fma(ny, num(0x1.921fb54442d18p-1), xa));
+        const std::string z = emit("fmul double " + r + ", " + r), z2 = emit("fmul double " + z + ", " + z),
+                          z4 = emit("fmul double " + z2 + ", " + z2);
+        // Estrin's scheme: ((k7 z + k6) z2 + k5 z + k4) z4 + (k3 z + k2) z2 + k1 z + k0
+        auto poly = [&](const double (&k)[8]) {
+            std::string p[4];
+            for (int i = 0; i < 4; ++i) p[i] = fma(num(k[2 * i + 1]), z, num(k[2 * i]));
+            return fma(fma(p[3], z2, p[2]), z4, fma(p[1], z2, p[0]));
+        };
+        static constexpr double S[8] = { -0x1.5555555555555p-3, 0x1.1111111111111p-7, -0x1.a01a01a01a01ap-13,
+                                         0x1.71de3a556c734p-19, -0x1.ae64567f544e4p-26, 0x1.6124613a86d09p-33,
+                                         -0x1.ae7f3e733b81fp-41, 0x1.952c77030ad4ap-49 };
+        static constexpr double C[8] = { -0.5, 0x1.5555555555555p-5, -0x1.6c16c16c16c17p-10,
+                                         0x1.a01a01a01a01ap-16, -0x1.27e4fb7789f5cp-22, 0x1.1eed8eff8d898p-29,
+                                         -0x1.93974a8c07c9dp-37, 0x1.ae7f3e733b81fp-45 };
+        const std::string sp = fma(poly(S), emit("fmul double " + r + ", " + z), r), cp = fma(poly(C), z, One);
+        // The quadrant q = j / 2: swapped where odd, then the signs' bits
+        const std::string swap = emit("icmp ne i64 " + emit("and i64 " + j + ", 2") + ", 0");
+        const std::string s0 = emit("select i1 " + swap + ", double " + cp + ", double " + sp),
+                          c0 = emit("select i1 " + swap + ", double " + sp + ", double " + cp);
+        const std::string sign = "-9223372036854775808";
+        const std::string ms = emit("and i64 " + emit("xor i64 " + emit("shl i64 " + j + ", 61") + ", " +
+                                                      emit("bitcast double " + x + " to i64")) + ", " + sign);
+        const std::string mc = emit("and i64 " + emit("shl i64 " + emit("add i64 " + j + ", 2") + ", 61") + ", " + sign);
+        const std::string s1 = emit("bitcast i64 " + emit("xor i64 " + emit("bitcast double " + s0 + " to i64") + ", " + ms) + " to double"),
+                          c1 = emit("bitcast i64 " + emit("xor i64 " + emit("bitcast double " + c0 + " to i64") + ", " + mc) + " to double");
+        // No angle left in x (or not finite): NaN
+        const std::string ok = emit("fcmp olt double " + xa + ", " + num(0x1p52)), nan = num(std::numeric_limits<double>::quiet_NaN());
+        return { emit("select i1 " + ok + ", double " + s1 + ", double " + nan),
+                 emit("select i1 " + ok + ", double " + c1 + ", double " + nan) };
+    }
+
     struct Reg { std::string v, du, dv; };
     static inline const std::string Zero = "0.0", One = "1.0";
 
@@ -192,10 +233,7 @@ private:
             }
             case Op::Sin:
             case Op::Cos: {
-                std::string sc = emit("call { double, double } inttoptr (i64 " +
-                                      std::to_string((uintptr_t) &formula_math::sincos) + " to ptr)(double " + A.v + ")");
-                std::string s = emit("extractvalue { double, double } " + sc + ", 0"),
-                            c = emit("extractvalue { double, double } " + sc + ", 1");
+                const auto [s, c] = sincos(A.v);
                 Reg js = chain(A, s, c), jc = chain(A, c, neg(s));
                 const bool is_sin = in.op == Op::Sin;
                 R = is_sin ? js : jc;

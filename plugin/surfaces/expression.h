@@ -22,14 +22,14 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
+#include <limits>
 #include <map>
 #include <stdexcept>
 #include <string>
 #include <tuple>
 #include <type_traits>
 #include <vector>
-
-#include <drjit/math.h>
 
 namespace vecsurf {
 
@@ -509,15 +509,58 @@ template <typename T, int Order, typename Math> struct Jet : JetSecond<T, Order>
     }
 };
 
+/**
+ * sin x and cos x together, in steps that the compiled formula spells the
+ * same in LLVM IR (compiled_formula.h), so that the two agree bit for bit:
+ * every sum of a product is one fused multiply-add. The octant j (even) by
+ * x's multiple of pi/4, the remainder r = |x| - j pi/4 in two FMA steps (pi/4
+ * as two doubles), then the Taylor series of sin r (to r^17) and cos r (to
+ * r^16) by Estrin's scheme: the first term left out is under 1e-16 of the
+ * result for |r| <= pi/4. Within 2 ulp of the correctly rounded values while
+ * j is exact (|x| < 2^52); tests/test_compiled_formula.py measures it.
+ */
+inline void sincos_fma(double x, double &s, double &c) {
+    const double xa = std::abs(x), q = xa * 0x1.45f306dc9c883p+0;  // 4 / pi
+    // (as LLVM's saturating conversion: NaN to 0)
+    const uint64_t j0 = q < 0x1p63 ? (uint64_t) (int64_t) q : q == q ? (uint64_t) INT64_MAX : 0;
+    const uint64_t j = (j0 + 1) & ~uint64_t(1);
+    const double ny = -(double) (int64_t) j;
+    const double r = std::fma(ny, 0x1.1a62633145c07p-55, std::fma(ny, 0x1.921fb54442d18p-1, xa));
+    const double z = r * r, z2 = z * z, z4 = z2 * z2;
+    const double sp = std::fma(
+        std::fma(std::fma(std::fma(0x1.952c77030ad4ap-49, z, -0x1.ae7f3e733b81fp-41), z2,
+                          std::fma(0x1.6124613a86d09p-33, z, -0x1.ae64567f544e4p-26)),
+                 z4,
+                 std::fma(std::fma(0x1.71de3a556c734p-19, z, -0x1.a01a01a01a01ap-13), z2,
+                          std::fma(0x1.1111111111111p-7, z, -0x1.5555555555555p-3))),
+        r * z, r);
+    const double cp = std::fma(
+        std::fma(std::fma(std::fma(0x1.ae7f3e733b81fp-45, z, -0x1.93974a8c07c9dp-37), z2,
+                          std::fma(0x1.1eed8eff8d898p-29, z, -0x1.27e4fb7789f5cp-22)),
+                 z4,
+                 std::fma(std::fma(0x1.a01a01a01a01ap-16, z, -0x1.6c16c16c16c17p-10), z2,
+                          std::fma(0x1.5555555555555p-5, z, -0.5))),
+        z, 1.0);
+    // sin(q pi/2 + r), cos(q pi/2 + r) for the quadrant q = j / 2: a swap
+    // and the signs, as bit masks (no branch on the quadrant)
+    uint64_t bs, bc, bx;
+    std::memcpy(&bs, &sp, 8);
+    std::memcpy(&bc, &cp, 8);
+    std::memcpy(&bx, &x, 8);
+    const uint64_t swap = uint64_t(0) - ((j >> 1) & 1), sign = uint64_t(1) << 63;
+    const uint64_t s0 = (bs & ~swap) | (bc & swap), c0 = (bc & ~swap) | (bs & swap);
+    const uint64_t s1 = s0 ^ ((j << 61) & sign) ^ (bx & sign), c1 = c0 ^ (((j + 2) << 61) & sign);
+    std::memcpy(&s, &s1, 8);
+    std::memcpy(&c, &c1, 8);
+    if (!(xa < 0x1p52)) s = c = std::numeric_limits<double>::quiet_NaN();  // no angle left in x (or not finite)
+}
+
 /// Math on double, for sampling and the per-domain iteration.
 struct ScalarMath {
     using T = double;
     static T sin(T x) { return std::sin(x); }
     static T cos(T x) { return std::cos(x); }
-    static void sincos(T x, T &s, T &c) {
-        // Dr.Jit's polynomial sincos: as accurate as libm's, 1.7x faster
-        std::tie(s, c) = drjit::sincos(x);
-    }
+    static void sincos(T x, T &s, T &c) { sincos_fma(x, s, c); }
     static T tan(T x) { return std::tan(x); }
     static T asin(T x) { return std::asin(x); }
     static T acos(T x) { return std::acos(x); }
