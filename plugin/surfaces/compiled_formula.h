@@ -75,26 +75,21 @@ private:
         auto fma = [&](const std::string &a, const std::string &b, const std::string &c) {
             return emit("call double @llvm.fma.f64(double " + a + ", double " + b + ", double " + c + ")");
         };
-        const std::string xa = intrinsic("fabs", x), q = emit("fmul double " + xa + ", " + num(0x1.45f306dc9c883p+0));
+        namespace n = sincos_numbers;
+        const std::string xa = intrinsic("fabs", x), q = emit("fmul double " + xa + ", " + num(n::four_over_pi));
         const std::string j0 = emit("call i64 @llvm.fptosi.sat.i64.f64(double " + q + ")");
         const std::string j = emit("and i64 " + emit("add i64 " + j0 + ", 1") + ", -2");
         const std::string ny = emit("fneg double " + emit("sitofp i64 " + j + " to double"));
-        const std::string r = fma(ny, num(0x1.1a62633145c07p-55), fma(ny, num(0x1.921fb54442d18p-1), xa));
+        const std::string r = fma(ny, num(n::pi4_lo), fma(ny, num(n::pi4_hi), xa));
         const std::string z = emit("fmul double " + r + ", " + r), z2 = emit("fmul double " + z + ", " + z),
                           z4 = emit("fmul double " + z2 + ", " + z2);
-        // Estrin's scheme: ((k7 z + k6) z2 + k5 z + k4) z4 + (k3 z + k2) z2 + k1 z + k0
-        auto poly = [&](const double (&k)[8]) {
+        auto estrin8 = [&](const double (&k)[8]) {  // as vecsurf::estrin8
             std::string p[4];
             for (int i = 0; i < 4; ++i) p[i] = fma(num(k[2 * i + 1]), z, num(k[2 * i]));
             return fma(fma(p[3], z2, p[2]), z4, fma(p[1], z2, p[0]));
         };
-        static constexpr double S[8] = { -0x1.5555555555555p-3, 0x1.1111111111111p-7, -0x1.a01a01a01a01ap-13,
-                                         0x1.71de3a556c734p-19, -0x1.ae64567f544e4p-26, 0x1.6124613a86d09p-33,
-                                         -0x1.ae7f3e733b81fp-41, 0x1.952c77030ad4ap-49 };
-        static constexpr double C[8] = { -0.5, 0x1.5555555555555p-5, -0x1.6c16c16c16c17p-10,
-                                         0x1.a01a01a01a01ap-16, -0x1.27e4fb7789f5cp-22, 0x1.1eed8eff8d898p-29,
-                                         -0x1.93974a8c07c9dp-37, 0x1.ae7f3e733b81fp-45 };
-        const std::string sp = fma(poly(S), emit("fmul double " + r + ", " + z), r), cp = fma(poly(C), z, One);
+        const std::string sp = fma(estrin8(n::sin), emit("fmul double " + r + ", " + z), r),
+                          cp = fma(estrin8(n::cos), z, One);
         // The quadrant q = j / 2: swapped where odd, then the signs' bits
         const std::string swap = emit("icmp ne i64 " + emit("and i64 " + j + ", 2") + ", 0");
         const std::string s0 = emit("select i1 " + swap + ", double " + cp + ", double " + sp),

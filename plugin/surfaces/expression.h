@@ -509,6 +509,25 @@ template <typename T, int Order, typename Math> struct Jet : JetSecond<T, Order>
     }
 };
 
+/// sincos_fma's numbers: 4 / pi, pi / 4 as two doubles, and the Taylor
+/// coefficients of (sin r / r - 1) / r^2 and (cos r - 1) / r^2 in r^2.
+namespace sincos_numbers {
+inline constexpr double four_over_pi = 0x1.45f306dc9c883p+0, pi4_hi = 0x1.921fb54442d18p-1,
+                        pi4_lo = 0x1.1a62633145c07p-55;
+inline constexpr double sin[8] = { -0x1.5555555555555p-3, 0x1.1111111111111p-7, -0x1.a01a01a01a01ap-13,
+                                   0x1.71de3a556c734p-19, -0x1.ae64567f544e4p-26, 0x1.6124613a86d09p-33,
+                                   -0x1.ae7f3e733b81fp-41, 0x1.952c77030ad4ap-49 };
+inline constexpr double cos[8] = { -0.5, 0x1.5555555555555p-5, -0x1.6c16c16c16c17p-10,
+                                   0x1.a01a01a01a01ap-16, -0x1.27e4fb7789f5cp-22, 0x1.1eed8eff8d898p-29,
+                                   -0x1.93974a8c07c9dp-37, 0x1.ae7f3e733b81fp-45 };
+} // namespace sincos_numbers
+
+/// k0 + k1 z + ... + k7 z^7 by Estrin's scheme, z2 = z^2, z4 = z2^2.
+inline double estrin8(const double (&k)[8], double z, double z2, double z4) {
+    return std::fma(std::fma(std::fma(k[7], z, k[6]), z2, std::fma(k[5], z, k[4])), z4,
+                    std::fma(std::fma(k[3], z, k[2]), z2, std::fma(k[1], z, k[0])));
+}
+
 /**
  * sin x and cos x together, in steps that the compiled formula spells the
  * same in LLVM IR (compiled_formula.h), so that the two agree bit for bit:
@@ -520,27 +539,15 @@ template <typename T, int Order, typename Math> struct Jet : JetSecond<T, Order>
  * j is exact (|x| < 2^52); tests/test_compiled_formula.py measures it.
  */
 inline void sincos_fma(double x, double &s, double &c) {
-    const double xa = std::abs(x), q = xa * 0x1.45f306dc9c883p+0;  // 4 / pi
+    namespace n = sincos_numbers;
+    const double xa = std::abs(x), q = xa * n::four_over_pi;
     // (as LLVM's saturating conversion: NaN to 0)
     const uint64_t j0 = q < 0x1p63 ? (uint64_t) (int64_t) q : q == q ? (uint64_t) INT64_MAX : 0;
     const uint64_t j = (j0 + 1) & ~uint64_t(1);
     const double ny = -(double) (int64_t) j;
-    const double r = std::fma(ny, 0x1.1a62633145c07p-55, std::fma(ny, 0x1.921fb54442d18p-1, xa));
+    const double r = std::fma(ny, n::pi4_lo, std::fma(ny, n::pi4_hi, xa));
     const double z = r * r, z2 = z * z, z4 = z2 * z2;
-    const double sp = std::fma(
-        std::fma(std::fma(std::fma(0x1.952c77030ad4ap-49, z, -0x1.ae7f3e733b81fp-41), z2,
-                          std::fma(0x1.6124613a86d09p-33, z, -0x1.ae64567f544e4p-26)),
-                 z4,
-                 std::fma(std::fma(0x1.71de3a556c734p-19, z, -0x1.a01a01a01a01ap-13), z2,
-                          std::fma(0x1.1111111111111p-7, z, -0x1.5555555555555p-3))),
-        r * z, r);
-    const double cp = std::fma(
-        std::fma(std::fma(std::fma(0x1.ae7f3e733b81fp-45, z, -0x1.93974a8c07c9dp-37), z2,
-                          std::fma(0x1.1eed8eff8d898p-29, z, -0x1.27e4fb7789f5cp-22)),
-                 z4,
-                 std::fma(std::fma(0x1.a01a01a01a01ap-16, z, -0x1.6c16c16c16c17p-10), z2,
-                          std::fma(0x1.5555555555555p-5, z, -0.5))),
-        z, 1.0);
+    const double sp = std::fma(estrin8(n::sin, z, z2, z4), r * z, r), cp = std::fma(estrin8(n::cos, z, z2, z4), z, 1.0);
     // sin(q pi/2 + r), cos(q pi/2 + r) for the quadrant q = j / 2: a swap
     // and the signs, as bit masks (no branch on the quadrant)
     uint64_t bs, bc, bx;
